@@ -1,0 +1,529 @@
+"""Rig configuration: TOML files validated into pydantic models.
+
+Every number that describes a rig lives in ``config/*.toml`` and arrives here; code never carries
+rig values. Field names carry their unit (``_m``, ``_kg``, ``_pa``, ``_m3_s`` ...). Everything is SI
+except angles, which operators give in degrees in fields whose names end in ``_deg``; the models
+convert them once (``PoseLimits.as_array()`` is in m and rad).
+
+Validation is strict: an unknown key, a missing key, a wrong type (a string for a number, a
+boolean for a number), a non-finite or non-positive physical quantity, a range whose ends are
+swapped, a neutral leg length outside the stroke, and joints that make the neutral pose singular
+are all rejected. :func:`load_rig` collects every problem and raises one :class:`ConfigError`
+naming the file, the key path and the reason of each.
+
+Pressures are gauge (Pa above atmosphere), as a rig's gauges read.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from functools import cached_property
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from stewartd.errors import ConfigError
+
+# ---------------------------------------------------------------------------------------------
+# Shared field types: strict numbers (TOML integers are accepted where a float is expected,
+# booleans and strings are not), finite, with the sign a physical quantity needs.
+
+_F = dict(strict=True, allow_inf_nan=False)
+Positive = Annotated[float, Field(gt=0, **_F)]
+NonNegative = Annotated[float, Field(ge=0, **_F)]
+Real = Annotated[float, Field(**_F)]
+Fraction = Annotated[float, Field(ge=0, lt=1, **_F)]
+PositiveInt = Annotated[int, Field(gt=0, strict=True)]
+Vec3 = tuple[Real, Real, Real]
+Angle3 = tuple[Real, Real, Real]
+
+
+class _Section(BaseModel):
+    """Base of every config section: unknown keys are errors, sections are immutable (numbers are
+    strict through their field types)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _range_check(name: str, lo: float, hi: float) -> None:
+    if lo > hi:
+        raise ValueError(f"{name}: lower end {lo:g} is above upper end {hi:g}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry
+
+
+class ParametricGeometry(_Section):
+    """Joints on two circles, in three pairs a chord ``d`` apart (RIGS.md, Geometry)."""
+
+    kind: Literal["parametric"]
+    base_radius_m: Positive
+    platform_radius_m: Positive
+    base_pair_spacing_m: Positive
+    platform_pair_spacing_m: Positive
+    base_pair_centres_deg: Angle3 = (0.0, 120.0, 240.0)
+    platform_pair_centres_deg: Angle3 = (60.0, 180.0, 300.0)
+
+    @model_validator(mode="after")
+    def _chords_fit(self) -> "ParametricGeometry":
+        if self.base_pair_spacing_m >= 2 * self.base_radius_m:
+            raise ValueError(
+                f"base_pair_spacing_m: {self.base_pair_spacing_m:g} m does not fit on a circle of "
+                f"radius {self.base_radius_m:g} m (must be below the diameter)"
+            )
+        if self.platform_pair_spacing_m >= 2 * self.platform_radius_m:
+            raise ValueError(
+                f"platform_pair_spacing_m: {self.platform_pair_spacing_m:g} m does not fit on a "
+                f"circle of radius {self.platform_radius_m:g} m (must be below the diameter)"
+            )
+        return self
+
+    def joints_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """Base joints B (3, 6) in the base frame and platform joints P (3, 6) in the platform frame.
+
+        Leg i joins base joint ``cb_k -/+ tb`` to platform joint ``cp_k -/+ tp`` as in the table
+        of RIGS.md: base pair k carries legs 2k+1, 2k+2; the platform pair *before* the base pair
+        (counter-clockwise) and the one after carry them, so that neighbouring legs cross.
+        """
+        tb = math.asin(self.base_pair_spacing_m / 2 / self.base_radius_m)
+        tp = math.asin(self.platform_pair_spacing_m / 2 / self.platform_radius_m)
+        cb = [math.radians(a) for a in self.base_pair_centres_deg]
+        cp = [math.radians(a) for a in self.platform_pair_centres_deg]
+        base_angles = [cb[0] - tb, cb[0] + tb, cb[1] - tb, cb[1] + tb, cb[2] - tb, cb[2] + tb]
+        # Platform pairs are centred between base pairs: leg 1 uses the pair at cp[2] (300 deg,
+        # i.e. -60 deg), leg 2 the pair at cp[0] (60 deg), and so on round the circle.
+        plat_angles = [cp[2] + tp, cp[0] - tp, cp[0] + tp, cp[1] - tp, cp[1] + tp, cp[2] - tp]
+        base = np.array(
+            [[self.base_radius_m * math.cos(a) for a in base_angles],
+             [self.base_radius_m * math.sin(a) for a in base_angles],
+             [0.0] * 6]
+        )
+        plat = np.array(
+            [[self.platform_radius_m * math.cos(a) for a in plat_angles],
+             [self.platform_radius_m * math.sin(a) for a in plat_angles],
+             [0.0] * 6]
+        )
+        return base, plat
+
+
+Joint = tuple[Real, Real, Real]
+SixJoints = tuple[Joint, Joint, Joint, Joint, Joint, Joint]
+
+
+class ExplicitGeometry(_Section):
+    """Twelve surveyed joint coordinates: base joints in the base frame, platform joints in the
+    platform frame, legs in order 1..6."""
+
+    kind: Literal["explicit"]
+    base_joints_m: SixJoints
+    platform_joints_m: SixJoints
+
+    def joints_m(self) -> tuple[np.ndarray, np.ndarray]:
+        return (np.array(self.base_joints_m, dtype=float).T.copy(),
+                np.array(self.platform_joints_m, dtype=float).T.copy())
+
+
+Geometry = Annotated[Union[ParametricGeometry, ExplicitGeometry], Field(discriminator="kind")]
+
+
+# ---------------------------------------------------------------------------------------------
+# Legs, limits, body
+
+
+class Legs(_Section):
+    """Leg length range: ``min_length_m`` fully retracted, ``max_length_m`` fully extended (the
+    cushions start beyond these), ``neutral_length_m`` at the neutral pose."""
+
+    neutral_length_m: Positive
+    min_length_m: Positive
+    max_length_m: Positive
+
+    @model_validator(mode="after")
+    def _neutral_inside(self) -> "Legs":
+        if self.min_length_m >= self.max_length_m:
+            raise ValueError(
+                f"min_length_m: {self.min_length_m:g} m is not below max_length_m "
+                f"{self.max_length_m:g} m"
+            )
+        if not self.min_length_m < self.neutral_length_m < self.max_length_m:
+            raise ValueError(
+                f"neutral_length_m: {self.neutral_length_m:g} m is outside the stroke "
+                f"[{self.min_length_m:g}, {self.max_length_m:g}] m"
+            )
+        return self
+
+    @property
+    def stroke_m(self) -> float:
+        return self.max_length_m - self.min_length_m
+
+
+class PoseLimits(_Section):
+    """Symmetric single-axis limits of the pose relative to neutral."""
+
+    surge_m: Positive
+    sway_m: Positive
+    heave_m: Positive
+    roll_deg: Annotated[float, Field(gt=0, lt=90, **_F)]
+    pitch_deg: Annotated[float, Field(gt=0, lt=90, **_F)]
+    yaw_deg: Annotated[float, Field(gt=0, lt=180, **_F)]
+
+    def as_array(self) -> np.ndarray:
+        """Limits in SI: [m, m, m, rad, rad, rad]."""
+        return np.array([self.surge_m, self.sway_m, self.heave_m,
+                         math.radians(self.roll_deg), math.radians(self.pitch_deg),
+                         math.radians(self.yaw_deg)])
+
+
+class Workspace(_Section):
+    """How a pose is judged reachable."""
+
+    leg_margin_m: NonNegative = Field(description="distance kept from each stroke end")
+    max_condition_number: Annotated[float, Field(gt=1, **_F)]
+    bound_samples: PositiveInt = 4000
+    bound_seed: Annotated[int, Field(ge=0, strict=True)] = 0
+
+
+class Payload(_Section):
+    """The moving mass: platform with its nominal payload."""
+
+    mass_kg: Positive
+    inertia_kg_m2: tuple[Positive, Positive, Positive] = Field(
+        description="principal moments Ix, Iy, Iz about the centre of mass")
+    com_offset_m: Vec3 = Field(description="centre of mass in the platform frame")
+    gravity_m_s2: Positive = 9.80665
+
+
+Range = tuple[Real, Real]
+PositiveRange = tuple[Positive, Positive]
+
+
+class Uncertainty(_Section):
+    """The uncertainty set Sigma of the paper's Assumption 1: a box of payload parameters, plus
+    the hydraulic ranges for robustness runs. Scales multiply the nominal payload."""
+
+    mass_scale: PositiveRange
+    inertia_scale: PositiveRange
+    com_offset_x_m: Range
+    com_offset_y_m: Range
+    com_offset_z_m: Range
+    bulk_modulus_pa: PositiveRange
+    dead_volume_m3: PositiveRange
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "Uncertainty":
+        for name in type(self).model_fields:
+            lo, hi = getattr(self, name)
+            _range_check(name, lo, hi)
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# Hydraulics, I/O, controller, solver settings
+
+
+class Hydraulics(_Section):
+    """Cylinders, valves and power pack (the same for every leg). Pressures are gauge."""
+
+    piston_area_m2: Positive
+    annulus_area_m2: Positive
+    rod_piston_mass_kg: Positive
+    valve_rated_flow_m3_s: Positive
+    valve_rated_drop_pa: Positive = Field(description="total drop at rated flow (both lands)")
+    valve_time_constant_s: Positive
+    valve_underlap_fraction: Fraction
+    supply_pa: Positive
+    pump_flow_m3_s: Positive
+    pump_cutoff_band_pa: Positive
+    accumulator_gas_volume_m3: Positive
+    accumulator_precharge_pa: Positive
+    accumulator_polytropic_index: Annotated[float, Field(ge=1, le=1.67, **_F)]
+    relief_pa: Positive
+    tank_pa: NonNegative
+    bulk_modulus_pa: Positive
+    dead_volume_m3: Positive
+    leakage_m3_s_pa: NonNegative
+    friction_static_n: NonNegative
+    friction_coulomb_n: NonNegative
+    friction_stribeck_speed_m_s: Positive
+    friction_viscous_n_s_m: NonNegative
+    cushion_stiffness_n_m: Positive
+    cushion_damping_n_s_m: NonNegative
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Hydraulics":
+        if self.annulus_area_m2 >= self.piston_area_m2:
+            raise ValueError(
+                f"annulus_area_m2: {self.annulus_area_m2:g} m^2 is not below piston_area_m2 "
+                f"{self.piston_area_m2:g} m^2 (single-rod cylinder)"
+            )
+        if self.relief_pa <= self.supply_pa:
+            raise ValueError(
+                f"relief_pa: {self.relief_pa:g} Pa is not above supply_pa {self.supply_pa:g} Pa")
+        if self.tank_pa >= self.supply_pa:
+            raise ValueError(
+                f"tank_pa: {self.tank_pa:g} Pa is not below supply_pa {self.supply_pa:g} Pa")
+        if self.accumulator_precharge_pa >= self.supply_pa:
+            raise ValueError(
+                f"accumulator_precharge_pa: {self.accumulator_precharge_pa:g} Pa is not below "
+                f"supply_pa {self.supply_pa:g} Pa: the accumulator would hold no oil")
+        if self.friction_coulomb_n > self.friction_static_n:
+            raise ValueError(
+                f"friction_coulomb_n: {self.friction_coulomb_n:g} N is above friction_static_n "
+                f"{self.friction_static_n:g} N")
+        return self
+
+    @property
+    def valve_flow_coefficient_m3_s_pa05(self) -> float:
+        """Flow coefficient of one land: rated flow at half the rated drop across it."""
+        return self.valve_rated_flow_m3_s / math.sqrt(self.valve_rated_drop_pa / 2)
+
+
+class IO(_Section):
+    """Converter channels and their ranges."""
+
+    ad_bits: Annotated[int, Field(ge=8, le=24, strict=True)]
+    da_bits: Annotated[int, Field(ge=8, le=24, strict=True)]
+    ad_range_v: Range
+    da_range_v: Range
+    lvdt_range_v: Range = Field(description="voltage at min_length_m and at max_length_m")
+    pressure_channels: PositiveInt
+    pressure_range_pa: Range
+    pressure_range_v: Range
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "IO":
+        for name in ("ad_range_v", "da_range_v", "lvdt_range_v", "pressure_range_pa",
+                     "pressure_range_v"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: lower end {lo:g} is not below upper end {hi:g}")
+        for name in ("lvdt_range_v", "pressure_range_v"):
+            lo, hi = getattr(self, name)
+            if lo < self.ad_range_v[0] or hi > self.ad_range_v[1]:
+                raise ValueError(
+                    f"{name}: [{lo:g}, {hi:g}] V does not fit in ad_range_v "
+                    f"[{self.ad_range_v[0]:g}, {self.ad_range_v[1]:g}] V")
+        return self
+
+    @property
+    def ad_step_v(self) -> float:
+        return (self.ad_range_v[1] - self.ad_range_v[0]) / 2**self.ad_bits
+
+    @property
+    def da_step_v(self) -> float:
+        return (self.da_range_v[1] - self.da_range_v[0]) / 2**self.da_bits
+
+
+class Controller(_Section):
+    """Controller selection and gains (the paper's Sec. 5 values unless tuned)."""
+
+    name: Literal["pd", "robust-lyapunov", "robust-geometric"]
+    kp_n_m: Positive
+    kv_n_s_m: Positive
+    eps: Positive
+    s1_per_s: Positive
+    eps1: Positive
+    force_scale_n_per_v: Positive | None = Field(
+        default=None,
+        description="leg force per valve volt; default: supply_pa * piston_area_m2 / da full scale")
+
+
+class Kinematics(_Section):
+    """Forward-kinematics solver settings."""
+
+    fk_tolerance_m: Annotated[float, Field(gt=0, lt=1e-3, **_F)]
+    fk_max_iterations: Annotated[int, Field(ge=1, le=100, strict=True)]
+
+
+class Loop(_Section):
+    rate_hz: Annotated[float, Field(gt=0, le=20000, **_F)]
+
+
+class RigInfo(_Section):
+    name: Annotated[str, Field(min_length=1, strict=True)]
+    description: str = ""
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole rig
+
+
+class RigConfig(_Section):
+    """A validated rig configuration. Build it with :func:`load_rig` (or :func:`parse_rig`)."""
+
+    rig: RigInfo
+    geometry: Geometry
+    legs: Legs
+    pose_limits: PoseLimits
+    workspace: Workspace
+    payload: Payload
+    uncertainty: Uncertainty
+    hydraulics: Hydraulics
+    io: IO
+    controller: Controller
+    kinematics: Kinematics
+    loop: Loop
+
+    # Derived data: computed once, on first use (the model is frozen, so it cannot go stale).
+
+    @cached_property
+    def joints_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """(B, P): base joints (3, 6) in the base frame, platform joints (3, 6) in the platform frame."""
+        return self.geometry.joints_m()
+
+    @cached_property
+    def neutral_height_m(self) -> float:
+        """z0: height of the platform frame above the base frame at the neutral pose, the height
+        at which leg 1 has its neutral length (all six agree: checked by :func:`validate_rig`)."""
+        from stewartd.geometry import neutral_heights_m
+
+        return float(neutral_heights_m(*self.joints_m, self.legs.neutral_length_m)[0])
+
+    @cached_property
+    def solver(self):
+        """The rig's :class:`stewartd.kinematics.KinematicsSolver` (preallocated, reused)."""
+        from stewartd.kinematics import KinematicsSolver
+
+        return KinematicsSolver(self)
+
+    @property
+    def force_scale_n_per_v(self) -> float:
+        """Leg force per valve volt: configured, or the force the supply pressure gives on the
+        piston area at the DA's full scale (PAPER-NOTES section 8)."""
+        if self.controller.force_scale_n_per_v is not None:
+            return self.controller.force_scale_n_per_v
+        full_scale_v = max(abs(v) for v in self.io.da_range_v)
+        return self.hydraulics.supply_pa * self.hydraulics.piston_area_m2 / full_scale_v
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading and error reporting
+
+_FIELD_PREFIX = re.compile(r"^([a-z_][a-z0-9_]*): (.*)$", re.S)
+_UNION_TAGS = {"parametric", "explicit"}
+
+
+def _key_path(loc: tuple) -> str:
+    parts = []
+    for i, part in enumerate(loc):
+        # Discriminated unions add the tag to the location (geometry.parametric.x): drop it.
+        if i == 1 and loc[0] == "geometry" and part in _UNION_TAGS:
+            continue
+        if isinstance(part, int):
+            parts[-1] = f"{parts[-1]}[{part}]" if parts else f"[{part}]"
+        else:
+            parts.append(str(part))
+    return ".".join(parts)
+
+
+def _problems_from(err: ValidationError) -> list[tuple[str, str]]:
+    problems = []
+    for e in err.errors(include_url=False):
+        loc = tuple(e["loc"])
+        kind = e["type"]
+        msg = e["msg"]
+        if kind == "extra_forbidden":
+            reason = "unknown key"
+        elif kind == "missing":
+            reason = "missing key"
+        elif kind == "value_error":
+            msg = msg.removeprefix("Value error, ")
+            m = _FIELD_PREFIX.match(msg)
+            if m:
+                loc = loc + (m.group(1),)
+                msg = m.group(2)
+            reason = msg
+        else:
+            got = e.get("input")
+            shown = repr(got) if not isinstance(got, dict) else "a table"
+            reason = f"{msg} (got {shown})"
+        problems.append((_key_path(loc), reason))
+    return problems
+
+
+def validate_rig(rig: RigConfig) -> list[tuple[str, str]]:
+    """Checks that span sections and need the rig's mathematics. Returns (key_path, reason)."""
+    from stewartd.geometry import neutral_heights_m
+    from stewartd.kinematics import jacobian
+
+    problems: list[tuple[str, str]] = []
+    base, plat = rig.joints_m
+    heights = neutral_heights_m(base, plat, rig.legs.neutral_length_m)
+    if not np.all(np.isfinite(heights)):
+        bad = [i + 1 for i in range(6) if not np.isfinite(heights[i])]
+        problems.append(("legs.neutral_length_m",
+                         f"{rig.legs.neutral_length_m:g} m is shorter than the horizontal distance "
+                         f"between the joints of leg(s) {bad}: no neutral pose exists"))
+        return problems
+    if np.ptp(heights) > 1e-6:
+        problems.append(("geometry",
+                         f"the joints give unequal neutral heights {np.round(heights, 6).tolist()} m "
+                         f"for neutral_length_m {rig.legs.neutral_length_m:g} m: all six legs must "
+                         f"reach the neutral length at one height"))
+        return problems
+    if heights[0] <= 0:
+        problems.append(("legs.neutral_length_m", "the neutral platform would sit below the base"))
+        return problems
+    J = jacobian(rig, np.zeros(6))
+    sv = np.linalg.svd(J, compute_uv=False)
+    cond = sv[0] / sv[-1] if sv[-1] > 0 else math.inf
+    if not cond <= rig.workspace.max_condition_number:
+        problems.append(("geometry",
+                         f"the joints make the neutral pose singular: condition number of J is "
+                         f"{cond:.3g}, above workspace.max_condition_number "
+                         f"{rig.workspace.max_condition_number:g}"))
+    pay, unc = rig.payload, rig.uncertainty
+    for axis, key in enumerate(("com_offset_x_m", "com_offset_y_m", "com_offset_z_m")):
+        lo, hi = getattr(unc, key)
+        if not lo <= pay.com_offset_m[axis] <= hi:
+            problems.append((f"uncertainty.{key}",
+                             f"range [{lo:g}, {hi:g}] m does not contain the nominal "
+                             f"payload.com_offset_m[{axis}] = {pay.com_offset_m[axis]:g} m"))
+    for key in ("mass_scale", "inertia_scale"):
+        lo, hi = getattr(unc, key)
+        if not lo <= 1.0 <= hi:
+            problems.append((f"uncertainty.{key}",
+                             f"range [{lo:g}, {hi:g}] does not contain the nominal scale 1"))
+    for key in ("bulk_modulus_pa", "dead_volume_m3"):
+        lo, hi = getattr(unc, key)
+        nominal = getattr(rig.hydraulics, key)
+        if not lo <= nominal <= hi:
+            problems.append((f"uncertainty.{key}",
+                             f"range [{lo:g}, {hi:g}] does not contain the nominal "
+                             f"hydraulics.{key} = {nominal:g}"))
+    return problems
+
+
+def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
+    """Validate a parsed TOML document. Raises :class:`ConfigError` naming ``source``."""
+    try:
+        rig = RigConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(source, _problems_from(err)) from None
+    problems = validate_rig(rig)
+    if problems:
+        raise ConfigError(source, problems)
+    return rig
+
+
+def load_rig(path: str | Path) -> RigConfig:
+    """Read and validate a rig configuration file.
+
+    Raises :class:`ConfigError` (a ``ValueError``) naming the file, and for each problem the key
+    path and the reason; a TOML syntax error names the line and column.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(str(path), [("", f"cannot read the file: {err.strerror or err}")]) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(str(path), [("", f"not valid TOML: {err}")]) from None
+    return parse_rig(data, str(path))

@@ -1,0 +1,89 @@
+"""Rotation matrices and their derivatives, and neutral-pose geometry (PAPER-NOTES section 1).
+
+Everything here is pure arithmetic on numbers or numpy arrays: no rig, no I/O. The rotation
+functions take the cosines and sines of the Euler angles, as Python floats (one pose) or numpy
+arrays of one shape (many poses at once), and return a flat list of matrix entries, row-major,
+that the caller stacks. One formula serves both cases, so the single-pose fast path and the
+batched workspace checks cannot disagree.
+
+Convention: ``R = Rx(alpha) @ Ry(beta) @ Rz(gamma)``, z up, angles in rad.
+Derivatives: ``dR/dalpha = S(ex) R``, ``dR/dbeta = Rx S(ey) Ry Rz``, ``dR/dgamma = Rx Ry S(ez) Rz``
+(the Appendix's J2 columns); second derivatives ``H_jk = d2R / dtheta_j dtheta_k`` for J_dot.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotation_entries(ca, sa, cb, sb, cg, sg) -> list:
+    """The 9 entries of R, row-major."""
+    return [
+        cb * cg, -cb * sg, sb,
+        ca * sg + sa * sb * cg, ca * cg - sa * sb * sg, -sa * cb,
+        sa * sg - ca * sb * cg, sa * cg + ca * sb * sg, ca * cb,
+    ]
+
+
+def rotation_derivative_entries(ca, sa, cb, sb, cg, sg) -> list:
+    """The 27 entries of dR/dalpha, dR/dbeta, dR/dgamma (three 3x3 matrices, row-major)."""
+    z = 0.0 * ca
+    return [
+        # dR/dalpha = S(ex) R: rows [0, -R_2, R_1]
+        z, z, z,
+        -sa * sg + ca * sb * cg, -sa * cg - ca * sb * sg, -ca * cb,
+        ca * sg + sa * sb * cg, ca * cg - sa * sb * sg, -sa * cb,
+        # dR/dbeta = Rx Ry' Rz
+        -sb * cg, sb * sg, cb,
+        sa * cb * cg, -sa * cb * sg, sa * sb,
+        -ca * cb * cg, ca * cb * sg, -ca * sb,
+        # dR/dgamma = Rx Ry Rz'
+        -cb * sg, -cb * cg, z,
+        ca * cg - sa * sb * sg, -ca * sg - sa * sb * cg, z,
+        sa * cg + ca * sb * sg, -sa * sg + ca * sb * cg, z,
+    ]
+
+
+def rotation_hessian_entries(ca, sa, cb, sb, cg, sg) -> list:
+    """The 54 entries of the six distinct second derivatives of R, in the order
+    (aa, ab, ag, bb, bg, gg), each 3x3 row-major."""
+    z = 0.0 * ca
+    # First derivatives, needed for the mixed terms with alpha: H_a* = S(ex) dR/d*.
+    db = [-sb * cg, sb * sg, cb, sa * cb * cg, -sa * cb * sg, sa * sb,
+          -ca * cb * cg, ca * cb * sg, -ca * sb]
+    dg = [-cb * sg, -cb * cg, z, ca * cg - sa * sb * sg, -ca * sg - sa * sb * cg, z,
+          sa * cg + ca * sb * sg, -sa * sg + ca * sb * cg, z]
+    da_1 = [-sa * sg + ca * sb * cg, -sa * cg - ca * sb * sg, -ca * cb]
+    da_2 = [ca * sg + sa * sb * cg, ca * cg - sa * sb * sg, -sa * cb]
+
+    def s_ex(m):  # S(ex) @ M for M given as 9 entries: rows [0, -M_2, M_1]
+        return [z, z, z, -m[6], -m[7], -m[8], m[3], m[4], m[5]]
+
+    h_aa = s_ex([z, z, z] + da_1 + da_2)
+    h_ab = s_ex(db)
+    h_ag = s_ex(dg)
+    h_bb = [-cb * cg, cb * sg, -sb,
+            -sa * sb * cg, sa * sb * sg, sa * cb,
+            ca * sb * cg, -ca * sb * sg, -ca * cb]
+    h_bg = [sb * sg, sb * cg, z,
+            -sa * cb * sg, -sa * cb * cg, z,
+            ca * cb * sg, ca * cb * cg, z]
+    h_gg = [-cb * cg, cb * sg, z,
+            -ca * sg - sa * sb * cg, -ca * cg + sa * sb * sg, z,
+            -sa * sg + ca * sb * cg, -sa * cg - ca * sb * sg, z]
+    return h_aa + h_ab + h_ag + h_bb + h_bg + h_gg
+
+
+def skew(v) -> np.ndarray:
+    """S(v), so that S(v) @ w = v x w."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def neutral_heights_m(base_m: np.ndarray, platform_m: np.ndarray, neutral_length_m: float) -> np.ndarray:
+    """For each leg, the platform height z0 at which it has ``neutral_length_m`` with the
+    platform level and centred. NaN where the leg cannot reach (too short for the horizontal gap).
+    """
+    horizontal2 = np.sum((platform_m[:2] - base_m[:2]) ** 2, axis=0)
+    with np.errstate(invalid="ignore"):
+        vertical = np.sqrt(neutral_length_m**2 - horizontal2)
+    return base_m[2] - platform_m[2] + vertical

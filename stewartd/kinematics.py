@@ -1,0 +1,298 @@
+"""Inverse and forward kinematics and the Jacobian (PAPER-NOTES sections 1 and 2).
+
+Pose ``q = [u, v, w, alpha, beta, gamma]`` relative to neutral, in m and rad. With
+``R = Rx Ry Rz`` and ``D = [u, v, w + z0]``:
+
+.. math::
+
+    l_i = R P_i + D - B_i, \\qquad y_i = \\lVert l_i \\rVert, \\qquad n_i = l_i / y_i
+
+    J_i = n_i^T [\\, I_3 \\mid \\partial_\\alpha R\\, P_i \\mid \\partial_\\beta R\\, P_i
+          \\mid \\partial_\\gamma R\\, P_i \\,], \\qquad \\dot y = J(q)\\, \\dot q
+
+``q_dot`` holds Euler-angle rates. Forward kinematics solves ``y(q) = y_measured`` by
+Newton-Raphson, warm-started; it reports its iteration count and residual and never returns a
+pose it did not converge to.
+
+The module functions take a :class:`~stewartd.config.RigConfig` and use its cached
+:class:`KinematicsSolver` (``rig.solver``). Functions ending in ``_many`` take poses of shape
+(N, 6) and are vectorised; the single-pose functions share their formulas
+(:mod:`stewartd.geometry`) and are tuned for one call per control cycle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from stewartd.errors import ForwardKinematicsError, SingularPoseError
+from stewartd.geometry import (
+    rotation_derivative_entries,
+    rotation_entries,
+    rotation_hessian_entries,
+)
+
+if TYPE_CHECKING:
+    from stewartd.config import RigConfig
+
+# Newton steps are capped to keep a far guess from jumping to another assembly mode of the
+# platform (m for translation, rad for rotation; larger steps are scaled down, not refused).
+_MAX_STEP = np.array([0.1, 0.1, 0.1, 0.2, 0.2, 0.2])
+# Second-derivative pairs: H index for (k, m) in (alpha, beta, gamma)^2, order aa ab ag bb bg gg.
+_H_INDEX = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+
+
+@dataclass(frozen=True, slots=True)
+class ForwardResult:
+    """Outcome of one forward-kinematics solve.
+
+    ``residual_m`` is the largest leg-length mismatch ``max |y(pose) - y_measured|`` at ``pose``;
+    ``iterations`` counts Newton updates. ``converged`` is True when the residual is within the
+    configured tolerance; otherwise ``pose`` is the last iterate and must not be used as a
+    measurement.
+    """
+
+    pose: np.ndarray
+    iterations: int
+    residual_m: float
+    converged: bool
+    reason: str = ""
+
+
+class KinematicsSolver:
+    """Kinematics of one rig, with the joint data laid out for speed.
+
+    Build it once per rig (``rig.solver`` does); it holds no per-call state except the result of
+    the last forward solve (``last``), which the control loop's monitoring reads.
+    """
+
+    def __init__(self, rig: "RigConfig"):
+        base, plat = rig.joints_m
+        self.base_m = np.ascontiguousarray(base, dtype=float)  # (3, 6)
+        self.platform_m = np.ascontiguousarray(plat, dtype=float)  # (3, 6)
+        self.neutral_height_m = float(rig.neutral_height_m)
+        self.tolerance_m = float(rig.kinematics.fk_tolerance_m)
+        self.max_iterations = int(rig.kinematics.fk_max_iterations)
+        self._offset = -self.base_m.copy()
+        self._offset[2] += self.neutral_height_m  # l = R P + [u, v, w]^T + (z0 e_z - B)
+        self.neutral_pose = np.zeros(6)
+        self.last: ForwardResult | None = None
+
+    # -- single pose -----------------------------------------------------------------------
+
+    @staticmethod
+    def _trig(pose) -> tuple[float, float, float, float, float, float, float, float, float]:
+        u, v, w, a, b, g = pose.tolist() if isinstance(pose, np.ndarray) else map(float, pose)
+        return u, v, w, math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(g), math.sin(g)
+
+    def inverse(self, pose) -> np.ndarray:
+        """Leg lengths y (6,) in m at ``pose``."""
+        u, v, w, ca, sa, cb, sb, cg, sg = self._trig(pose)
+        R = np.array(rotation_entries(ca, sa, cb, sb, cg, sg)).reshape(3, 3)
+        return self._legs_from(u, v, w, R @ self.platform_m)[1]
+
+    def legs_and_jacobian(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Leg lengths y (6,), unit leg vectors n (3, 6) and the Jacobian J (6, 6) at ``pose``."""
+        u, v, w, ca, sa, cb, sb, cg, sg = self._trig(pose)
+        rot = np.array(rotation_entries(ca, sa, cb, sb, cg, sg)
+                       + rotation_derivative_entries(ca, sa, cb, sb, cg, sg)).reshape(12, 3)
+        W = rot @ self.platform_m  # rows 0-2: R P; 3-5: dR/da P; 6-8: dR/db P; 9-11: dR/dg P
+        l, y = self._legs_from(u, v, w, W)
+        n = l / y
+        J = np.empty((6, 6))
+        J[:, :3] = n.T
+        J[:, 3:] = np.einsum("kji,ji->ik", W[3:].reshape(3, 3, 6), n)
+        return y, n, J
+
+    def _legs_from(self, u, v, w, W):
+        """Leg vectors l (3, 6) and lengths y (6,) from W, whose first three rows are R P."""
+        l = W[:3] + self._offset
+        l[0] += u
+        l[1] += v
+        l[2] += w
+        return l, np.sqrt(np.einsum("ij,ij->j", l, l))
+
+    def jacobian(self, pose) -> np.ndarray:
+        """J (6, 6): ``y_dot = J @ q_dot`` with Euler-angle rates in q_dot."""
+        return self.legs_and_jacobian(pose)[2]
+
+    def jacobian_and_derivative(self, pose, pose_rate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Leg lengths y (6,), J (6, 6) and its time derivative J_dot (6, 6) along ``pose_rate``.
+
+        With ``l_dot_i = D_dot + R_dot P_i`` and ``n_dot = (I - n n^T) l_dot / y``:
+        ``J_dot_i = [n_dot_i^T | n_dot_i^T dR_k P_i + n_i^T (sum_m H_km theta_dot_m) P_i]``.
+        """
+        u, v, w, ca, sa, cb, sb, cg, sg = self._trig(pose)
+        rate = np.asarray(pose_rate, dtype=float)
+        rot = np.array(rotation_entries(ca, sa, cb, sb, cg, sg)
+                       + rotation_derivative_entries(ca, sa, cb, sb, cg, sg)
+                       + rotation_hessian_entries(ca, sa, cb, sb, cg, sg)).reshape(30, 3)
+        W = rot @ self.platform_m  # (30, 6)
+        l, y = self._legs_from(u, v, w, W)
+        n = l / y
+        W1 = W[3:12].reshape(3, 3, 6)  # dR_k P
+        H = W[12:30].reshape(6, 3, 6)  # H_km P, distinct pairs
+        theta_dot = rate[3:]
+        l_dot = np.einsum("k,kji->ji", theta_dot, W1)
+        l_dot += rate[:3, None]
+        n_dot = (l_dot - n * np.einsum("ji,ji->i", n, l_dot)) / y
+        dW1 = np.einsum("m,kmji->kji", theta_dot, H[_H_INDEX])  # d/dt(dR_k) P
+        J = np.empty((6, 6))
+        J[:, :3] = n.T
+        J[:, 3:] = np.einsum("kji,ji->ik", W1, n)
+        Jd = np.empty((6, 6))
+        Jd[:, :3] = n_dot.T
+        Jd[:, 3:] = np.einsum("kji,ji->ik", W1, n_dot) + np.einsum("kji,ji->ik", dW1, n)
+        return y, J, Jd
+
+    def solve_forward(self, lengths, guess=None) -> ForwardResult:
+        """Newton-Raphson on ``y(q) - lengths = 0`` from ``guess`` (default: neutral).
+
+        Stops when the largest leg residual is within the configured tolerance, or after the
+        configured iteration cap, or when J becomes singular. Steps are capped (``_MAX_STEP``) and
+        halved while they increase the residual, so that a poor guess does not run away.
+        Never raises for a solve that fails: the result says so.
+        """
+        target = np.asarray(lengths, dtype=float)
+        if target.shape != (6,) or not np.all(np.isfinite(target)) or np.any(target <= 0):
+            result = ForwardResult(np.full(6, np.nan), 0, math.inf, False,
+                                   f"leg lengths must be six finite positive numbers, got {target!r}")
+            self.last = result
+            return result
+        q = self.neutral_pose.copy() if guess is None else np.array(guess, dtype=float)
+        y, _, J = self.legs_and_jacobian(q)
+        r = y - target
+        res = float(np.max(np.abs(r)))
+        it = 0
+        reason = ""
+        while res > self.tolerance_m:
+            if it >= self.max_iterations:
+                reason = f"no convergence in {it} iterations (residual {res:.3g} m)"
+                break
+            try:
+                dq = np.linalg.solve(J, r)
+            except np.linalg.LinAlgError:
+                reason = "Jacobian singular during the solve"
+                break
+            worst = float(np.max(np.abs(dq) / _MAX_STEP))
+            if worst > 1.0:
+                dq /= worst
+            it += 1
+            for _ in range(8):  # backtracking: accept the first step that does not worsen things
+                q_new = q - dq
+                y, _, J = self.legs_and_jacobian(q_new)
+                r_new = y - target
+                res_new = float(np.max(np.abs(r_new)))
+                if res_new < res or res_new <= self.tolerance_m:
+                    break
+                dq *= 0.5
+            q, r, res = q_new, r_new, res_new
+            if not np.isfinite(res):
+                reason = "the solve diverged"
+                break
+        converged = res <= self.tolerance_m
+        result = ForwardResult(q, it, res, converged, "" if converged else reason)
+        self.last = result
+        return result
+
+    # -- many poses --------------------------------------------------------------------------
+
+    def _rot_many(self, poses: np.ndarray, order: int) -> np.ndarray:
+        a, b, g = poses[:, 3], poses[:, 4], poses[:, 5]
+        trig = (np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(g), np.sin(g))
+        entries = rotation_entries(*trig)
+        if order >= 1:
+            entries += rotation_derivative_entries(*trig)
+        return np.stack(entries, axis=-1).reshape(len(poses), -1, 3)
+
+    def legs_many(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """Leg lengths (N, 6) and unit leg vectors (N, 3, 6) for poses (N, 6)."""
+        poses = _as_poses(poses)
+        W = self._rot_many(poses, 0) @ self.platform_m
+        l = W + self._offset + poses[:, :3, None]
+        y = np.sqrt(np.einsum("nji,nji->ni", l, l))
+        return y, l / y[:, None, :]
+
+    def jacobian_many(self, poses) -> np.ndarray:
+        """Jacobians (N, 6, 6) for poses (N, 6)."""
+        poses = _as_poses(poses)
+        W = self._rot_many(poses, 1) @ self.platform_m  # (N, 12, 6)
+        l = W[:, :3] + self._offset + poses[:, :3, None]
+        n = l / np.sqrt(np.einsum("nji,nji->ni", l, l))[:, None, :]
+        J = np.empty((len(poses), 6, 6))
+        J[:, :, :3] = np.swapaxes(n, 1, 2)
+        J[:, :, 3:] = np.einsum("nkji,nji->nik", W[:, 3:].reshape(-1, 3, 3, 6), n)
+        return J
+
+
+def _as_poses(poses) -> np.ndarray:
+    arr = np.asarray(poses, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != 6:
+        raise ValueError(f"poses must have shape (N, 6), got {arr.shape}")
+    return arr
+
+
+def _as_pose(pose) -> np.ndarray:
+    arr = np.asarray(pose, dtype=float)
+    if arr.shape != (6,):
+        raise ValueError(f"a pose is six numbers [u, v, w, alpha, beta, gamma], got shape {arr.shape}")
+    return arr
+
+
+# -- module API (names used by the acceptance harness) -------------------------------------
+
+
+def inverse(rig: "RigConfig", pose) -> np.ndarray:
+    """Inverse kinematics: the six leg lengths (m) at ``pose``."""
+    return rig.solver.inverse(_as_pose(pose))
+
+
+def jacobian(rig: "RigConfig", pose) -> np.ndarray:
+    """The analytic Jacobian J (6, 6) of PAPER-NOTES section 2 at ``pose``."""
+    return rig.solver.jacobian(_as_pose(pose))
+
+
+def jacobian_derivative(rig: "RigConfig", pose, pose_rate) -> np.ndarray:
+    """dJ/dt (6, 6) at ``pose`` moving at ``pose_rate`` (Euler-angle rates)."""
+    return rig.solver.jacobian_and_derivative(_as_pose(pose), _as_pose(pose_rate))[2]
+
+
+def solve_forward(rig: "RigConfig", lengths, guess=None) -> ForwardResult:
+    """Forward kinematics with its status; never raises for a failed solve."""
+    return rig.solver.solve_forward(lengths, guess)
+
+
+def forward(rig: "RigConfig", lengths, guess=None) -> np.ndarray:
+    """Forward kinematics: the pose whose leg lengths are ``lengths``, by Newton-Raphson from
+    ``guess`` (default: the neutral pose). Raises :class:`ForwardKinematicsError` when the solve
+    does not converge to the configured tolerance; the error carries iterations and residual."""
+    result = rig.solver.solve_forward(lengths, guess)
+    if not result.converged:
+        raise ForwardKinematicsError(
+            f"forward kinematics failed: {result.reason}", result.iterations, result.residual_m,
+            result.pose)
+    return result.pose
+
+
+def inverse_many(rig: "RigConfig", poses) -> np.ndarray:
+    """Leg lengths (N, 6) for poses (N, 6)."""
+    return rig.solver.legs_many(poses)[0]
+
+
+def jacobian_many(rig: "RigConfig", poses) -> np.ndarray:
+    """Jacobians (N, 6, 6) for poses (N, 6)."""
+    return rig.solver.jacobian_many(poses)
+
+
+def inverse_jacobian(J: np.ndarray) -> np.ndarray:
+    """J^-1, refusing a singular J with :class:`SingularPoseError`."""
+    try:
+        Jinv = np.linalg.inv(J)
+    except np.linalg.LinAlgError:
+        raise SingularPoseError("the Jacobian is singular at this pose") from None
+    if not np.all(np.isfinite(Jinv)):
+        raise SingularPoseError("the Jacobian is singular at this pose")
+    return Jinv
