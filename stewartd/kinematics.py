@@ -49,7 +49,8 @@ _H_INDEX = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 class ForwardResult:
     """Outcome of one forward-kinematics solve.
 
-    ``residual_m`` is the largest leg-length mismatch ``max |y(pose) - y_measured|`` at ``pose``;
+    ``residual_m`` is the 2-norm of the leg-length mismatch ``|y(pose) - y_measured|`` at ``pose``
+    (so no leg is off by more);
     ``iterations`` counts Newton updates. ``converged`` is True when the residual is within the
     configured tolerance; otherwise ``pose`` is the last iterate and must not be used as a
     measurement.
@@ -79,122 +80,144 @@ class KinematicsSolver:
         self._offset = -self.base_m.copy()
         self._offset[2] += self.neutral_height_m  # l = R P + [u, v, w]^T + (z0 e_z - B)
         self.neutral_pose = np.zeros(6)
+        self.neutral_pose.flags.writeable = False
         self.last: ForwardResult | None = None
 
     # -- single pose -----------------------------------------------------------------------
 
     @staticmethod
-    def _trig(pose) -> tuple[float, float, float, float, float, float, float, float, float]:
-        u, v, w, a, b, g = pose.tolist() if isinstance(pose, np.ndarray) else map(float, pose)
-        return u, v, w, math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(g), math.sin(g)
+    def _trig(pose: np.ndarray) -> tuple[float, float, float, float, float, float]:
+        _, _, _, a, b, g = pose.tolist()
+        return math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(g), math.sin(g)
 
-    def inverse(self, pose) -> np.ndarray:
-        """Leg lengths y (6,) in m at ``pose``."""
-        u, v, w, ca, sa, cb, sb, cg, sg = self._trig(pose)
-        R = np.array(rotation_entries(ca, sa, cb, sb, cg, sg)).reshape(3, 3)
-        return self._legs_from(u, v, w, R @ self.platform_m)[1]
-
-    def legs_and_jacobian(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Leg lengths y (6,), unit leg vectors n (3, 6) and the Jacobian J (6, 6) at ``pose``."""
-        u, v, w, ca, sa, cb, sb, cg, sg = self._trig(pose)
-        rot = np.array(rotation_entries(ca, sa, cb, sb, cg, sg)
-                       + rotation_derivative_entries(ca, sa, cb, sb, cg, sg)).reshape(12, 3)
-        W = rot @ self.platform_m  # rows 0-2: R P; 3-5: dR/da P; 6-8: dR/db P; 9-11: dR/dg P
-        l, y = self._legs_from(u, v, w, W)
-        n = l / y
-        J = np.empty((6, 6))
-        J[:, :3] = n.T
-        J[:, 3:] = np.einsum("kji,ji->ik", W[3:].reshape(3, 3, 6), n)
-        return y, n, J
-
-    def _legs_from(self, u, v, w, W):
+    def _legs_from(self, pose: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Leg vectors l (3, 6) and lengths y (6,) from W, whose first three rows are R P."""
         l = W[:3] + self._offset
-        l[0] += u
-        l[1] += v
-        l[2] += w
-        return l, np.sqrt(np.einsum("ij,ij->j", l, l))
+        l += pose[:3, None]
+        return l, np.sqrt((l * l).sum(axis=0))
 
-    def jacobian(self, pose) -> np.ndarray:
+    def inverse(self, pose: np.ndarray) -> np.ndarray:
+        """Leg lengths y (6,) in m at ``pose`` (an ndarray of shape (6,))."""
+        R = np.array(rotation_entries(*self._trig(pose))).reshape(3, 3)
+        return self._legs_from(pose, R @ self.platform_m)[1]
+
+    def _legs_with_derivatives(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Leg lengths y (6,), unit leg vectors n (3, 6), and W (12, 6) whose rows 3-11 are
+        dR/dtheta_k P: everything J needs, without forming J."""
+        trig = self._trig(pose)
+        rot = np.array(rotation_entries(*trig) + rotation_derivative_entries(*trig)).reshape(12, 3)
+        W = rot @ self.platform_m  # rows 0-2: R P; 3-5: dR/da P; 6-8: dR/db P; 9-11: dR/dg P
+        l, y = self._legs_from(pose, W)
+        return y, l / y, W
+
+    @staticmethod
+    def _jacobian_from(n: np.ndarray, W: np.ndarray) -> np.ndarray:
+        JT = np.empty((6, 6))
+        JT[:3] = n
+        JT[3:] = (W[3:12].reshape(3, 3, 6) * n).sum(axis=1)
+        return JT.T
+
+    def legs_and_jacobian(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Leg lengths y (6,), unit leg vectors n (3, 6) and the Jacobian J (6, 6) at ``pose``."""
+        y, n, W = self._legs_with_derivatives(pose)
+        return y, n, self._jacobian_from(n, W)
+
+    def jacobian(self, pose: np.ndarray) -> np.ndarray:
         """J (6, 6): ``y_dot = J @ q_dot`` with Euler-angle rates in q_dot."""
         return self.legs_and_jacobian(pose)[2]
 
-    def jacobian_and_derivative(self, pose, pose_rate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def jacobian_and_derivative(self, pose: np.ndarray, pose_rate: np.ndarray
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Leg lengths y (6,), J (6, 6) and its time derivative J_dot (6, 6) along ``pose_rate``.
 
         With ``l_dot_i = D_dot + R_dot P_i`` and ``n_dot = (I - n n^T) l_dot / y``:
         ``J_dot_i = [n_dot_i^T | n_dot_i^T dR_k P_i + n_i^T (sum_m H_km theta_dot_m) P_i]``.
         """
-        u, v, w, ca, sa, cb, sb, cg, sg = self._trig(pose)
-        rate = np.asarray(pose_rate, dtype=float)
-        rot = np.array(rotation_entries(ca, sa, cb, sb, cg, sg)
-                       + rotation_derivative_entries(ca, sa, cb, sb, cg, sg)
-                       + rotation_hessian_entries(ca, sa, cb, sb, cg, sg)).reshape(30, 3)
+        trig = self._trig(pose)
+        rot = np.array(rotation_entries(*trig) + rotation_derivative_entries(*trig)
+                       + rotation_hessian_entries(*trig)).reshape(30, 3)
         W = rot @ self.platform_m  # (30, 6)
-        l, y = self._legs_from(u, v, w, W)
+        l, y = self._legs_from(pose, W)
         n = l / y
         W1 = W[3:12].reshape(3, 3, 6)  # dR_k P
-        H = W[12:30].reshape(6, 3, 6)  # H_km P, distinct pairs
-        theta_dot = rate[3:]
+        H = W[12:30].reshape(6, 3, 6)  # H_km P for the distinct pairs
+        theta_dot = pose_rate[3:]
         l_dot = np.einsum("k,kji->ji", theta_dot, W1)
-        l_dot += rate[:3, None]
-        n_dot = (l_dot - n * np.einsum("ji,ji->i", n, l_dot)) / y
-        dW1 = np.einsum("m,kmji->kji", theta_dot, H[_H_INDEX])  # d/dt(dR_k) P
-        J = np.empty((6, 6))
-        J[:, :3] = n.T
-        J[:, 3:] = np.einsum("kji,ji->ik", W1, n)
-        Jd = np.empty((6, 6))
-        Jd[:, :3] = n_dot.T
-        Jd[:, 3:] = np.einsum("kji,ji->ik", W1, n_dot) + np.einsum("kji,ji->ik", dW1, n)
-        return y, J, Jd
+        l_dot += pose_rate[:3, None]
+        n_dot = (l_dot - n * (n * l_dot).sum(axis=0)) / y
+        dW1 = np.einsum("kmji,m->kji", H[_H_INDEX], theta_dot)  # d/dt(dR_k) P: (3, 3, 6)
+        JT = np.empty((6, 6))
+        JT[:3] = n
+        JT[3:] = (W1 * n).sum(axis=1)
+        JdT = np.empty((6, 6))
+        JdT[:3] = n_dot
+        JdT[3:] = (W1 * n_dot + dW1 * n).sum(axis=1)
+        return y, JT.T, JdT.T
 
     def solve_forward(self, lengths, guess=None) -> ForwardResult:
-        """Newton-Raphson on ``y(q) - lengths = 0`` from ``guess`` (default: neutral).
+        """Newton-Raphson on ``f(q) = y(q) - lengths = 0`` from ``guess`` (default: neutral).
 
-        Stops when the largest leg residual is within the configured tolerance, or after the
-        configured iteration cap, or when J becomes singular. Steps are capped (``_MAX_STEP``) and
-        halved while they increase the residual, so that a poor guess does not run away.
-        Never raises for a solve that fails: the result says so.
+        Each iteration solves ``J dq = f`` at the current iterate. A step that does not reduce
+        ``|f|`` is halved (up to 12 times), and steps are capped (``_MAX_STEP``), so that a poor
+        guess does not run off to another assembly mode of the platform. From a warm start one
+        control period away, two iterations reach 1e-13 m.
+
+        Stops when ``|f|_2 <= fk_tolerance_m`` (so every leg is within it), after
+        ``fk_max_iterations`` updates, or when J is singular. Never raises for a failed solve:
+        the result says so and carries the last iterate.
         """
         target = np.asarray(lengths, dtype=float)
-        if target.shape != (6,) or not np.all(np.isfinite(target)) or np.any(target <= 0):
+        # min() is NaN when any entry is, and NaN > 0 is False; the dot product is inf for an inf.
+        if target.shape != (6,) or not (target.min() > 0 and math.isfinite(target @ target)):
             result = ForwardResult(np.full(6, np.nan), 0, math.inf, False,
                                    f"leg lengths must be six finite positive numbers, got {target!r}")
             self.last = result
             return result
-        q = self.neutral_pose.copy() if guess is None else np.array(guess, dtype=float)
-        y, _, J = self.legs_and_jacobian(q)
+        q = self.neutral_pose if guess is None else np.asarray(guess, dtype=float)
+        if q.shape != (6,) or not math.isfinite(q @ q):
+            q = self.neutral_pose  # a useless guess: start from neutral (q is never modified)
+        tol2 = self.tolerance_m**2
+        y, n, W = self._legs_with_derivatives(q)
         r = y - target
-        res = float(np.max(np.abs(r)))
+        rr = float(r @ r)
         it = 0
         reason = ""
-        while res > self.tolerance_m:
+        while rr > tol2:
             if it >= self.max_iterations:
-                reason = f"no convergence in {it} iterations (residual {res:.3g} m)"
+                reason = f"no convergence in {it} iterations"
                 break
             try:
-                dq = np.linalg.solve(J, r)
+                dq = np.linalg.solve(self._jacobian_from(n, W), r)
             except np.linalg.LinAlgError:
-                reason = "Jacobian singular during the solve"
+                reason = "the Jacobian is singular at the iterate"
                 break
-            worst = float(np.max(np.abs(dq) / _MAX_STEP))
-            if worst > 1.0:
-                dq /= worst
-            it += 1
-            for _ in range(8):  # backtracking: accept the first step that does not worsen things
-                q_new = q - dq
-                y, _, J = self.legs_and_jacobian(q_new)
-                r_new = y - target
-                res_new = float(np.max(np.abs(r_new)))
-                if res_new < res or res_new <= self.tolerance_m:
-                    break
+            if rr > 1e-6:  # only a residual above 1 mm can ask for a step near the cap
+                worst = float(np.max(np.abs(dq) / _MAX_STEP))
+                if worst > 1.0:
+                    dq /= worst
+            q_new = q - dq
+            y, n, W = self._legs_with_derivatives(q_new)
+            r_new = y - target
+            rr_new = float(r_new @ r_new)
+            halvings = 0
+            while not rr_new < rr and halvings < 12:  # also catches NaN
                 dq *= 0.5
-            q, r, res = q_new, r_new, res_new
-            if not np.isfinite(res):
-                reason = "the solve diverged"
+                halvings += 1
+                q_new = q - dq
+                y, n, W = self._legs_with_derivatives(q_new)
+                r_new = y - target
+                rr_new = float(r_new @ r_new)
+            if not rr_new < rr:
+                reason = "no step reduces the residual"
                 break
-        converged = res <= self.tolerance_m
-        result = ForwardResult(q, it, res, converged, "" if converged else reason)
+            q, r, rr = q_new, r_new, rr_new
+            it += 1
+        if it == 0:
+            q = q.copy()  # never hand back the caller's guess or the shared neutral pose
+        converged = rr <= tol2
+        if not converged and not reason:
+            reason = "the residual is not finite"
+        result = ForwardResult(q, it, math.sqrt(rr) if rr == rr else math.inf, converged, reason)
         self.last = result
         return result
 
