@@ -391,6 +391,13 @@ class RigConfig(_Section):
 
         return KinematicsSolver(self)
 
+    @cached_property
+    def nominal_body(self):
+        """The nominal payload as :class:`stewartd.dynamics.BodyParameters` (sigma_bar)."""
+        from stewartd.dynamics import BodyParameters
+
+        return BodyParameters.nominal(self)
+
     @property
     def force_scale_n_per_v(self) -> float:
         """Leg force per valve volt: configured, or the force the supply pressure gives on the

@@ -46,32 +46,39 @@ def rotation_derivative_entries(ca, sa, cb, sb, cg, sg) -> list:
 
 def rotation_hessian_entries(ca, sa, cb, sb, cg, sg) -> list:
     """The 54 entries of the six distinct second derivatives of R, in the order
-    (aa, ab, ag, bb, bg, gg), each 3x3 row-major."""
+    (aa, ab, ag, bb, bg, gg), each 3x3 row-major.
+
+    The mixed terms with alpha are ``S(ex) dR/d*`` (rows ``[0, -M_2, M_1]``), since
+    ``dRx/dalpha = S(ex) Rx``; the others differentiate Ry and Rz twice.
+    """
     z = 0.0 * ca
-    # First derivatives, needed for the mixed terms with alpha: H_a* = S(ex) dR/d*.
-    db = [-sb * cg, sb * sg, cb, sa * cb * cg, -sa * cb * sg, sa * sb,
-          -ca * cb * cg, ca * cb * sg, -ca * sb]
-    dg = [-cb * sg, -cb * cg, z, ca * cg - sa * sb * sg, -ca * sg - sa * sb * cg, z,
-          sa * cg + ca * sb * sg, -sa * sg + ca * sb * cg, z]
-    da_1 = [-sa * sg + ca * sb * cg, -sa * cg - ca * sb * sg, -ca * cb]
-    da_2 = [ca * sg + sa * sb * cg, ca * cg - sa * sb * sg, -sa * cb]
-
-    def s_ex(m):  # S(ex) @ M for M given as 9 entries: rows [0, -M_2, M_1]
-        return [z, z, z, -m[6], -m[7], -m[8], m[3], m[4], m[5]]
-
-    h_aa = s_ex([z, z, z] + da_1 + da_2)
-    h_ab = s_ex(db)
-    h_ag = s_ex(dg)
-    h_bb = [-cb * cg, cb * sg, -sb,
-            -sa * sb * cg, sa * sb * sg, sa * cb,
-            ca * sb * cg, -ca * sb * sg, -ca * cb]
-    h_bg = [sb * sg, sb * cg, z,
-            -sa * cb * sg, -sa * cb * cg, z,
-            ca * cb * sg, ca * cb * cg, z]
-    h_gg = [-cb * cg, cb * sg, z,
-            -ca * sg - sa * sb * cg, -ca * cg + sa * sb * sg, z,
-            -sa * sg + ca * sb * cg, -sa * cg - ca * sb * sg, z]
-    return h_aa + h_ab + h_ag + h_bb + h_bg + h_gg
+    sasb, casb, sacb, cacb = sa * sb, ca * sb, sa * cb, ca * cb
+    return [
+        # aa = S(ex)^2 R: rows [0, -R_1, -R_2]
+        z, z, z,
+        -ca * sg - sasb * cg, -ca * cg + sasb * sg, sacb,
+        -sa * sg + casb * cg, -sa * cg - casb * sg, -cacb,
+        # ab = S(ex) dR/db
+        z, z, z,
+        cacb * cg, -cacb * sg, casb,
+        sacb * cg, -sacb * sg, sasb,
+        # ag = S(ex) dR/dg
+        z, z, z,
+        -sa * cg - casb * sg, sa * sg - casb * cg, z,
+        ca * cg - sasb * sg, -ca * sg - sasb * cg, z,
+        # bb = Rx Ry'' Rz
+        -cb * cg, cb * sg, -sb,
+        -sasb * cg, sasb * sg, sacb,
+        casb * cg, -casb * sg, -cacb,
+        # bg = Rx Ry' Rz'
+        sb * sg, sb * cg, z,
+        -sacb * sg, -sacb * cg, z,
+        cacb * sg, cacb * cg, z,
+        # gg = Rx Ry Rz''
+        -cb * cg, cb * sg, z,
+        -ca * sg - sasb * cg, -ca * cg + sasb * sg, z,
+        -sa * sg + casb * cg, -sa * cg - casb * sg, z,
+    ]
 
 
 def skew(v) -> np.ndarray:

@@ -41,8 +41,6 @@ if TYPE_CHECKING:
 # Newton steps are capped to keep a far guess from jumping to another assembly mode of the
 # platform (m for translation, rad for rotation; larger steps are scaled down, not refused).
 _MAX_STEP = np.array([0.1, 0.1, 0.1, 0.2, 0.2, 0.2])
-# Second-derivative pairs: H index for (k, m) in (alpha, beta, gamma)^2, order aa ab ag bb bg gg.
-_H_INDEX = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,28 +129,28 @@ class KinematicsSolver:
         """Leg lengths y (6,), J (6, 6) and its time derivative J_dot (6, 6) along ``pose_rate``.
 
         With ``l_dot_i = D_dot + R_dot P_i`` and ``n_dot = (I - n n^T) l_dot / y``:
-        ``J_dot_i = [n_dot_i^T | n_dot_i^T dR_k P_i + n_i^T (sum_m H_km theta_dot_m) P_i]``.
+        ``J_dot_i = [n_dot_i^T | n_dot_i^T dR_k P_i + n_i^T Hdot_k P_i]``, where
+        ``Hdot_k = d/dt(dR/dtheta_k) = sum_m H_km theta_dot_m``.
         """
         trig = self._trig(pose)
         rot = np.array(rotation_entries(*trig) + rotation_derivative_entries(*trig)
                        + rotation_hessian_entries(*trig)).reshape(30, 3)
-        W = rot @ self.platform_m  # (30, 6)
+        W = rot @ self.platform_m  # rows 0-2: R P; 3-11: dR_k P; 12-29: H_km P (aa ab ag bb bg gg)
         l, y = self._legs_from(pose, W)
         n = l / y
+        a, b, g = pose_rate[3:].tolist()
+        weights = np.array([[a, b, g, 0.0, 0.0, 0.0],
+                            [0.0, a, 0.0, b, g, 0.0],
+                            [0.0, 0.0, a, 0.0, b, g]])
+        dW1 = (weights @ W[12:30].reshape(6, 18)).reshape(3, 3, 6)  # Hdot_k P
         W1 = W[3:12].reshape(3, 3, 6)  # dR_k P
-        H = W[12:30].reshape(6, 3, 6)  # H_km P for the distinct pairs
-        theta_dot = pose_rate[3:]
-        l_dot = np.einsum("k,kji->ji", theta_dot, W1)
+        l_dot = (pose_rate[3:] @ W[3:12].reshape(3, 18)).reshape(3, 6)
         l_dot += pose_rate[:3, None]
         n_dot = (l_dot - n * (n * l_dot).sum(axis=0)) / y
-        dW1 = np.einsum("kmji,m->kji", H[_H_INDEX], theta_dot)  # d/dt(dR_k) P: (3, 3, 6)
-        JT = np.empty((6, 6))
-        JT[:3] = n
-        JT[3:] = (W1 * n).sum(axis=1)
         JdT = np.empty((6, 6))
         JdT[:3] = n_dot
         JdT[3:] = (W1 * n_dot + dW1 * n).sum(axis=1)
-        return y, JT.T, JdT.T
+        return y, self._jacobian_from(n, W), JdT.T
 
     def solve_forward(self, lengths, guess=None) -> ForwardResult:
         """Newton-Raphson on ``f(q) = y(q) - lengths = 0`` from ``guess`` (default: neutral).
@@ -316,6 +314,6 @@ def inverse_jacobian(J: np.ndarray) -> np.ndarray:
         Jinv = np.linalg.inv(J)
     except np.linalg.LinAlgError:
         raise SingularPoseError("the Jacobian is singular at this pose") from None
-    if not np.all(np.isfinite(Jinv)):
+    if not math.isfinite(Jinv.sum()):
         raise SingularPoseError("the Jacobian is singular at this pose")
     return Jinv
