@@ -130,17 +130,19 @@ def check_poses(rig: "RigConfig", poses, margin_m: float | None = None) -> Works
     poses = _as_poses(poses)
     lo, hi = _leg_limits(rig, margin_m)
     solver = rig.solver
+    finite = np.isfinite(poses).all(axis=1)
     y, _ = solver.legs_many(poses)
-    J = solver.jacobian_many(poses)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sv = np.linalg.svd(J, compute_uv=False)
-        cond = sv[:, 0] / sv[:, -1]
+    cond = np.full(len(poses), np.inf)
+    if finite.any():  # SVD fails outright on a NaN row: judge only finite poses by it
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sv = np.linalg.svd(solver.jacobian_many(poses[finite]), compute_uv=False)
+            cond[finite] = sv[:, 0] / sv[:, -1]
     cond = np.where(np.isfinite(cond), cond, np.inf)
     limits = rig.pose_limits.as_array()
     below = np.maximum(lo - y, 0.0)
     above = np.maximum(y - hi, 0.0)
     axis_excess = np.maximum(np.abs(poses) - limits, 0.0)
-    finite = np.isfinite(poses).all(axis=1) & np.isfinite(y).all(axis=1)
+    finite &= np.isfinite(y).all(axis=1)
     ok = (finite & (below == 0).all(axis=1) & (above == 0).all(axis=1)
           & (axis_excess == 0).all(axis=1) & (cond <= rig.workspace.max_condition_number))
     return WorkspaceReport(ok, poses, y, below, above, axis_excess, cond, (lo, hi), limits,
