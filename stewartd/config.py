@@ -49,9 +49,11 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _range_check(name: str, lo: float, hi: float) -> None:
-    if lo > hi:
-        raise ValueError(f"{name}: lower end {lo:g} is above upper end {hi:g}")
+def _raise_all(problems: list[str]) -> None:
+    """Raise every problem a validator found at once, one ``field: reason`` a line (the loader
+    splits them again and puts each under its own key path)."""
+    if problems:
+        raise ValueError("\n".join(problems))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -71,16 +73,14 @@ class ParametricGeometry(_Section):
 
     @model_validator(mode="after")
     def _chords_fit(self) -> "ParametricGeometry":
-        if self.base_pair_spacing_m >= 2 * self.base_radius_m:
-            raise ValueError(
-                f"base_pair_spacing_m: {self.base_pair_spacing_m:g} m does not fit on a circle of "
-                f"radius {self.base_radius_m:g} m (must be below the diameter)"
-            )
-        if self.platform_pair_spacing_m >= 2 * self.platform_radius_m:
-            raise ValueError(
-                f"platform_pair_spacing_m: {self.platform_pair_spacing_m:g} m does not fit on a "
-                f"circle of radius {self.platform_radius_m:g} m (must be below the diameter)"
-            )
+        problems = []
+        for side in ("base", "platform"):
+            spacing = getattr(self, f"{side}_pair_spacing_m")
+            radius = getattr(self, f"{side}_radius_m")
+            if spacing >= 2 * radius:
+                problems.append(f"{side}_pair_spacing_m: {spacing:g} m does not fit on a circle "
+                                f"of radius {radius:g} m (must be below the diameter)")
+        _raise_all(problems)
         return self
 
     def joints_m(self) -> tuple[np.ndarray, np.ndarray]:
@@ -146,15 +146,11 @@ class Legs(_Section):
     @model_validator(mode="after")
     def _neutral_inside(self) -> "Legs":
         if self.min_length_m >= self.max_length_m:
-            raise ValueError(
-                f"min_length_m: {self.min_length_m:g} m is not below max_length_m "
-                f"{self.max_length_m:g} m"
-            )
+            _raise_all([f"min_length_m: {self.min_length_m:g} m is not below max_length_m "
+                        f"{self.max_length_m:g} m"])
         if not self.min_length_m < self.neutral_length_m < self.max_length_m:
-            raise ValueError(
-                f"neutral_length_m: {self.neutral_length_m:g} m is outside the stroke "
-                f"[{self.min_length_m:g}, {self.max_length_m:g}] m"
-            )
+            _raise_all([f"neutral_length_m: {self.neutral_length_m:g} m is outside the stroke "
+                        f"[{self.min_length_m:g}, {self.max_length_m:g}] m"])
         return self
 
     @property
@@ -216,9 +212,12 @@ class Uncertainty(_Section):
 
     @model_validator(mode="after")
     def _ordered(self) -> "Uncertainty":
+        problems = []
         for name in type(self).model_fields:
             lo, hi = getattr(self, name)
-            _range_check(name, lo, hi)
+            if lo > hi:  # equal ends are allowed: that parameter is then known exactly
+                problems.append(f"{name}: lower end {lo:g} is above upper end {hi:g}")
+        _raise_all(problems)
         return self
 
 
@@ -256,25 +255,24 @@ class Hydraulics(_Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> "Hydraulics":
+        problems = []
         if self.annulus_area_m2 >= self.piston_area_m2:
-            raise ValueError(
-                f"annulus_area_m2: {self.annulus_area_m2:g} m^2 is not below piston_area_m2 "
-                f"{self.piston_area_m2:g} m^2 (single-rod cylinder)"
-            )
+            problems.append(f"annulus_area_m2: {self.annulus_area_m2:g} m^2 is not below "
+                            f"piston_area_m2 {self.piston_area_m2:g} m^2 (single-rod cylinder)")
         if self.relief_pa <= self.supply_pa:
-            raise ValueError(
-                f"relief_pa: {self.relief_pa:g} Pa is not above supply_pa {self.supply_pa:g} Pa")
+            problems.append(f"relief_pa: {self.relief_pa:g} Pa is not above supply_pa "
+                            f"{self.supply_pa:g} Pa")
         if self.tank_pa >= self.supply_pa:
-            raise ValueError(
-                f"tank_pa: {self.tank_pa:g} Pa is not below supply_pa {self.supply_pa:g} Pa")
+            problems.append(f"tank_pa: {self.tank_pa:g} Pa is not below supply_pa "
+                            f"{self.supply_pa:g} Pa")
         if self.accumulator_precharge_pa >= self.supply_pa:
-            raise ValueError(
-                f"accumulator_precharge_pa: {self.accumulator_precharge_pa:g} Pa is not below "
-                f"supply_pa {self.supply_pa:g} Pa: the accumulator would hold no oil")
+            problems.append(f"accumulator_precharge_pa: {self.accumulator_precharge_pa:g} Pa is "
+                            f"not below supply_pa {self.supply_pa:g} Pa: the accumulator would "
+                            f"hold no oil")
         if self.friction_coulomb_n > self.friction_static_n:
-            raise ValueError(
-                f"friction_coulomb_n: {self.friction_coulomb_n:g} N is above friction_static_n "
-                f"{self.friction_static_n:g} N")
+            problems.append(f"friction_coulomb_n: {self.friction_coulomb_n:g} N is above "
+                            f"friction_static_n {self.friction_static_n:g} N")
+        _raise_all(problems)
         return self
 
     @property
@@ -297,17 +295,18 @@ class IO(_Section):
 
     @model_validator(mode="after")
     def _ranges(self) -> "IO":
+        problems = []
         for name in ("ad_range_v", "da_range_v", "lvdt_range_v", "pressure_range_pa",
                      "pressure_range_v"):
             lo, hi = getattr(self, name)
             if not lo < hi:
-                raise ValueError(f"{name}: lower end {lo:g} is not below upper end {hi:g}")
+                problems.append(f"{name}: lower end {lo:g} is not below upper end {hi:g}")
         for name in ("lvdt_range_v", "pressure_range_v"):
             lo, hi = getattr(self, name)
             if lo < self.ad_range_v[0] or hi > self.ad_range_v[1]:
-                raise ValueError(
-                    f"{name}: [{lo:g}, {hi:g}] V does not fit in ad_range_v "
-                    f"[{self.ad_range_v[0]:g}, {self.ad_range_v[1]:g}] V")
+                problems.append(f"{name}: [{lo:g}, {hi:g}] V does not fit in ad_range_v "
+                                f"[{self.ad_range_v[0]:g}, {self.ad_range_v[1]:g}] V")
+        _raise_all(problems)
         return self
 
     @property
@@ -436,15 +435,18 @@ def _problems_from(err: ValidationError) -> list[tuple[str, str]]:
         msg = e["msg"]
         if kind == "extra_forbidden":
             reason = "unknown key"
-        elif kind == "missing":
+        elif kind == "missing" and not (loc and isinstance(loc[-1], int)):
             reason = "missing key"
+        elif kind == "missing" and loc and isinstance(loc[-1], int):
+            reason = f"too few values: item {loc[-1]} is missing"
         elif kind == "value_error":
-            msg = msg.removeprefix("Value error, ")
-            m = _FIELD_PREFIX.match(msg)
-            if m:
-                loc = loc + (m.group(1),)
-                msg = m.group(2)
-            reason = msg
+            for line in msg.removeprefix("Value error, ").splitlines():
+                m = _FIELD_PREFIX.match(line)
+                if m:
+                    problems.append((_key_path(loc + (m.group(1),)), m.group(2)))
+                else:
+                    problems.append((_key_path(loc), line))
+            continue
         else:
             got = e.get("input")
             shown = repr(got) if not isinstance(got, dict) else "a table"

@@ -220,7 +220,7 @@ BAD_CASES = [
     pytest.param(lambda d: _set(d, "controller.force_scale_n_per_v", math.inf),
                  "controller.force_scale_n_per_v", None, False, id="inf-optional-number"),
     pytest.param(lambda d: _set(d, "payload.inertia_kg_m2", [1.0, 2.0]),
-                 "payload.inertia_kg_m2", None, True, id="list-too-short"),
+                 "payload.inertia_kg_m2", "too few values", True, id="list-too-short"),
     pytest.param(lambda d: _set(d, "payload.inertia_kg_m2", [1.0, 2.0, 3.0, 4.0]),
                  "payload.inertia_kg_m2", None, True, id="list-too-long"),
 ]
@@ -249,9 +249,6 @@ def test_several_problems_all_reported(tmp_path):
     assert str(err).count(str(path)) >= 3  # one line per problem, each naming the file
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Uncertainty._ordered raises on the first swapped range, so a second swapped range in the "
-    "same section is not reported, although load_rig is documented to collect every problem"))
 def test_two_swapped_ranges_in_one_section_both_reported(tmp_path):
     data = motion_bed_data()
     _set(data, "uncertainty.mass_scale", [1.5, 0.75])
