@@ -292,6 +292,8 @@ class IO(_Section):
     pressure_channels: PositiveInt
     pressure_range_pa: Range
     pressure_range_v: Range
+    watchdog_s: Positive = Field(
+        default=0.05, description="board watchdog: valve outputs go to null without a DA update")
 
     @model_validator(mode="after")
     def _ranges(self) -> "IO":
@@ -316,6 +318,25 @@ class IO(_Section):
     @property
     def da_step_v(self) -> float:
         return (self.da_range_v[1] - self.da_range_v[0]) / 2**self.da_bits
+
+
+class Sil(_Section):
+    """The software-in-the-loop plant: what the simulation needs beyond the rig's own numbers
+    (sensor noise, numerics, the parts of the power pack that RIGS.md leaves open)."""
+
+    max_substep_s: Annotated[float, Field(gt=0, le=1e-3, **_F)]
+    lvdt_noise_m: NonNegative = Field(description="RMS noise of each LVDT, before the AD")
+    pressure_noise_pa: NonNegative = Field(description="RMS noise of each pressure transducer")
+    ad_delay_samples: Annotated[int, Field(ge=0, le=100, strict=True)] = 0
+    orifice_transition_pa: Positive = Field(
+        description="below this drop the square-root law turns linear (keeps the flow smooth)")
+    friction_smoothing_m_s: Positive = Field(
+        description="speed over which friction changes sign (tanh); smaller is stiffer")
+    supply_line_volume_m3: Positive = Field(description="oil between pump, accumulator and valves")
+    relief_gain_m3_s_pa: Positive = Field(description="relief flow per Pa above its setting")
+    dump_flow_coefficient_m3_s_pa05: Positive = Field(description="dump valve, fully open")
+    vapour_pressure_pa: Annotated[float, Field(lt=0, **_F)] = Field(
+        description="gauge floor of a chamber pressure (absolute pressure cannot go below zero)")
 
 
 class Controller(_Section):
@@ -367,6 +388,7 @@ class RigConfig(_Section):
     controller: Controller
     kinematics: Kinematics
     loop: Loop
+    sil: Sil
 
     # Derived data: computed once, on first use (the model is frozen, so it cannot go stale).
 
