@@ -244,6 +244,116 @@ def accumulator_oil(ps, par):
 
 
 @njit(cache=True)
+def leg_hydraulics(pa, pb, ps, u, x, v, par, dt, flow, i):
+    """One leg's two chambers over dt, linearly implicit on each chamber's own pressure.
+
+    ``x`` is the piston position from full retraction (m), ``v`` the leg speed (m/s, after the
+    mechanical update), ``u`` the spool fraction. Returns the new pressures, the flow drawn from
+    the supply and its derivative with respect to the supply pressure. Oil bookkeeping goes to
+    ``flow[i]`` (chamber A) and ``flow[6 + i]`` (chamber B), weighted by ``exp(p / beta)`` so
+    that it is the change of ``V exp(p / beta)``, the chamber's oil mass over the reference
+    density.
+    """
+    AA, AB = par[P_AA], par[P_AB]
+    beta, vdead, leak = par[P_BETA], par[P_VDEAD], par[P_LEAK]
+    kv, dl = par[P_KV], par[P_UNDERLAP]
+    pt, dpt, pmin, relief, reliefk = par[P_PT], par[P_DPT], par[P_PMIN], par[P_RELIEF], par[P_RELIEFK]
+    stroke = par[P_LMAX] - par[P_LMIN]
+    va = vdead + AA * min(max(x, 0.0), stroke)
+    vb = vdead + AB * min(max(stroke - x, 0.0), stroke)
+    # underlapped 4-way spool: P->A and B->T open with u, P->B and A->T against it
+    o_pa = min(max(u + dl, 0.0), 1.0)
+    o_at = min(max(-u + dl, 0.0), 1.0)
+    f_pa, d_pa = _sqrt_law(ps - pa, dpt)
+    f_at, d_at = _sqrt_law(pa - pt, dpt)
+    f_pb, d_pb = _sqrt_law(ps - pb, dpt)
+    f_bt, d_bt = _sqrt_law(pb - pt, dpt)
+    q_pa, q_at = kv * o_pa * f_pa, kv * o_at * f_at
+    q_pb, q_bt = kv * o_at * f_pb, kv * o_pa * f_bt
+    q_l = leak * (pa - pb)
+    rel_a = reliefk * (pa - relief) if pa > relief else 0.0
+    rel_b = reliefk * (pb - relief) if pb > relief else 0.0
+    qa = q_pa - q_at - q_l - rel_a
+    qb = q_pb - q_bt + q_l - rel_b
+    dqa = -kv * o_pa * d_pa - kv * o_at * d_at - leak - (reliefk if pa > relief else 0.0)
+    dqb = -kv * o_at * d_pb - kv * o_pa * d_bt - leak - (reliefk if pb > relief else 0.0)
+    fa = beta / va * (qa - AA * v)
+    fb = beta / vb * (qb + AB * v)
+    dfa = beta / va * dqa
+    dfb = beta / vb * dqb
+    pa_new = pa + dt * fa / (1.0 - dt * dfa)
+    pb_new = pb + dt * fb / (1.0 - dt * dfb)
+    # the flow that the implicit step actually applied (linearised at p)
+    qa_eff = qa + dqa * (pa_new - pa)
+    qb_eff = qb + dqb * (pb_new - pb)
+    if pa_new < pmin:
+        flow[15] += va * (pmin - pa_new) / beta
+        pa_new = pmin
+    if pb_new < pmin:
+        flow[15] += vb * (pmin - pb_new) / beta
+        pb_new = pmin
+    flow[i] += dt * qa_eff * math.exp(pa / beta)
+    flow[6 + i] += dt * qb_eff * math.exp(pb / beta)
+    return pa_new, pb_new, q_pa + q_pb, kv * (o_pa * d_pa + o_at * d_pb)
+
+
+@njit(cache=True)
+def supply_step(ps, q_supply, dq_supply, par, dt, flow):
+    """The supply node over dt (pump with its compensator band, relief, dump valve, accumulator
+    and hose compressibility), linearly implicit. ``q_supply`` is the valves' draw."""
+    pt, dpt, pmin, relief, reliefk = par[P_PT], par[P_DPT], par[P_PMIN], par[P_RELIEF], par[P_RELIEFK]
+    band = par[P_PUMPBAND]
+    frac = (par[P_PSET] - ps) / band
+    pump_on = par[P_PUMPON]
+    if frac >= 1.0:
+        q_pump, dq_pump = pump_on * par[P_PUMPQ], 0.0
+    elif frac > 0.0:
+        q_pump, dq_pump = pump_on * par[P_PUMPQ] * frac, -pump_on * par[P_PUMPQ] / band
+    else:
+        q_pump, dq_pump = 0.0, 0.0
+    q_rel = reliefk * (ps - relief) if ps > relief else 0.0
+    dq_rel = reliefk if ps > relief else 0.0
+    q_dump, dq_dump = 0.0, 0.0
+    if par[P_DUMP] > 0.0:
+        fd, dd = _sqrt_law(ps - pt, dpt)
+        q_dump, dq_dump = par[P_DUMPK] * fd, par[P_DUMPK] * dd
+    cap = gas_capacitance(ps, par)
+    f = (q_pump - q_supply - q_rel - q_dump) / cap
+    df = (dq_pump - dq_supply - dq_rel - dq_dump) / cap
+    ps_new = ps + dt * f / (1.0 - dt * df)
+    if ps_new < pmin:
+        ps_new = pmin
+    flow[12] += dt * (q_pump - q_supply - q_rel - q_dump + df * cap * (ps_new - ps))
+    flow[13] += dt * q_pump
+    flow[14] += dt * (q_rel + q_dump)
+    return ps_new
+
+
+# Leg test stand state: x (piston position from full retraction, m), v (m/s), spool, pa, pb,
+# ps, t. One cylinder pushing a mass against a constant external force, with the plant's own
+# valve, chamber, friction, cushion and supply code: for tests of one leg in isolation.
+L_X, L_V, L_SPOOL, L_PA, L_PB, L_PS, L_T = range(7)
+
+
+@njit(cache=True)
+def advance_leg_stand(s, par, mass_kg, load_n, valve_frac, n_sub, dt, flow):
+    lag = 1.0 - math.exp(-dt / par[P_TAU])
+    AA, AB = par[P_AA], par[P_AB]
+    for _ in range(n_sub):
+        s[L_SPOOL] += (valve_frac - s[L_SPOOL]) * lag
+        v = s[L_V]
+        y = s[L_X] + par[P_LMIN]
+        force = (s[L_PA] * AA - s[L_PB] * AB - friction(v, par) + cushion(y, v, par) - load_n)
+        s[L_V] += dt * force / mass_kg
+        s[L_X] += dt * s[L_V]
+        pa, pb, qs, dqs = leg_hydraulics(s[L_PA], s[L_PB], s[L_PS], s[L_SPOOL], s[L_X] - dt * s[L_V],
+                                         s[L_V], par, dt, flow, 0)
+        s[L_PA], s[L_PB] = pa, pb
+        s[L_PS] = supply_step(s[L_PS], qs, dqs, par, dt, flow)
+        s[L_T] += dt
+
+
+@njit(cache=True)
 def advance(s, par, B, P, valve_frac, stuck, n_sub, dt, flow, work):
     """Advance the state by ``n_sub`` substeps of ``dt`` with the spool targets ``valve_frac``
     (fraction of full opening, already DA-quantised and clipped); ``stuck[i]`` not NaN pins
@@ -262,10 +372,6 @@ def advance(s, par, B, P, valve_frac, stuck, n_sub, dt, flow, work):
     yd = np.empty(6)
     z0 = par[P_Z0]
     AA, AB = par[P_AA], par[P_AB]
-    beta, vdead, leak = par[P_BETA], par[P_VDEAD], par[P_LEAK]
-    kv, dl = par[P_KV], par[P_UNDERLAP]
-    pt, dpt, pmin, relief, reliefk = par[P_PT], par[P_DPT], par[P_PMIN], par[P_RELIEF], par[P_RELIEFK]
-    stroke = par[P_LMAX] - par[P_LMIN]
     mrod = par[P_ROD]
     lag = 1.0 - math.exp(-dt / par[P_TAU])
     q = s[S_Q:S_Q + 6]
@@ -310,75 +416,15 @@ def advance(s, par, B, P, valve_frac, stuck, n_sub, dt, flow, work):
         q_supply = 0.0
         dq_supply = 0.0
         for i in range(6):
-            x = y[i] - par[P_LMIN]
-            va = vdead + AA * min(max(x, 0.0), stroke)
-            vb = vdead + AB * min(max(stroke - x, 0.0), stroke)
-            u = s[S_SPOOL + i]
-            o_pa = min(max(u + dl, 0.0), 1.0)
-            o_at = min(max(-u + dl, 0.0), 1.0)
-            o_pb = o_at
-            o_bt = o_pa
-            pa, pb = s[S_PA + i], s[S_PB + i]
-            f_pa, d_pa = _sqrt_law(ps - pa, dpt)
-            f_at, d_at = _sqrt_law(pa - pt, dpt)
-            f_pb, d_pb = _sqrt_law(ps - pb, dpt)
-            f_bt, d_bt = _sqrt_law(pb - pt, dpt)
-            q_pa, q_at = kv * o_pa * f_pa, kv * o_at * f_at
-            q_pb, q_bt = kv * o_pb * f_pb, kv * o_bt * f_bt
-            q_l = leak * (pa - pb)
-            rel_a = reliefk * (pa - relief) if pa > relief else 0.0
-            rel_b = reliefk * (pb - relief) if pb > relief else 0.0
-            qa = q_pa - q_at - q_l - rel_a
-            qb = q_pb - q_bt + q_l - rel_b
-            dqa = -kv * o_pa * d_pa - kv * o_at * d_at - leak - (reliefk if pa > relief else 0.0)
-            dqb = -kv * o_pb * d_pb - kv * o_bt * d_bt - leak - (reliefk if pb > relief else 0.0)
-            fa = beta / va * (qa - AA * yd[i])
-            fb = beta / vb * (qb + AB * yd[i])
-            dfa = beta / va * dqa
-            dfb = beta / vb * dqb
-            pa_new = pa + dt * fa / (1.0 - dt * dfa)
-            pb_new = pb + dt * fb / (1.0 - dt * dfb)
-            # the flow that the implicit step actually applied (linearised at p)
-            qa_eff = qa + dqa * (pa_new - pa)
-            qb_eff = qb + dqb * (pb_new - pb)
-            if pa_new < pmin:
-                flow[15] += va * (pmin - pa_new) / beta
-                pa_new = pmin
-            if pb_new < pmin:
-                flow[15] += vb * (pmin - pb_new) / beta
-                pb_new = pmin
-            flow[i] += dt * qa_eff * math.exp(pa / beta)
-            flow[6 + i] += dt * qb_eff * math.exp(pb / beta)
+            pa_new, pb_new, qs, dqs = leg_hydraulics(
+                s[S_PA + i], s[S_PB + i], ps, s[S_SPOOL + i], y[i] - par[P_LMIN], yd[i], par, dt,
+                flow, i)
             s[S_PA + i] = pa_new
             s[S_PB + i] = pb_new
-            q_supply += q_pa + q_pb
-            dq_supply += kv * (o_pa * d_pa + o_pb * d_pb)
+            q_supply += qs
+            dq_supply += dqs
         # 4. supply node
-        band = par[P_PUMPBAND]
-        frac = (par[P_PSET] - ps) / band
-        pump_on = par[P_PUMPON]
-        if frac >= 1.0:
-            q_pump, dq_pump = pump_on * par[P_PUMPQ], 0.0
-        elif frac > 0.0:
-            q_pump, dq_pump = pump_on * par[P_PUMPQ] * frac, -pump_on * par[P_PUMPQ] / band
-        else:
-            q_pump, dq_pump = 0.0, 0.0
-        q_rel = reliefk * (ps - relief) if ps > relief else 0.0
-        dq_rel = reliefk if ps > relief else 0.0
-        q_dump, dq_dump = 0.0, 0.0
-        if par[P_DUMP] > 0.0:
-            fd, dd = _sqrt_law(ps - pt, dpt)
-            q_dump, dq_dump = par[P_DUMPK] * fd, par[P_DUMPK] * dd
-        cap = gas_capacitance(ps, par)
-        f = (q_pump - q_supply - q_rel - q_dump) / cap
-        df = (dq_pump - dq_supply - dq_rel - dq_dump) / cap
-        ps_new = ps + dt * f / (1.0 - dt * df)
-        if ps_new < pmin:
-            ps_new = pmin
-        flow[12] += dt * (q_pump - q_supply - q_rel - q_dump + df * cap * (ps_new - ps))
-        flow[13] += dt * q_pump
-        flow[14] += dt * (q_rel + q_dump)
-        s[S_PS] = ps_new
+        s[S_PS] = supply_step(ps, q_supply, dq_supply, par, dt, flow)
         s[S_T] += dt
 
 

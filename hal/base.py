@@ -1,0 +1,153 @@
+"""The HAL interface: one small contract that every board backend (SIL plant, serial DAQ, CAN
+DAQ) fulfils.
+
+A board has AD inputs (six LVDT channels, then the pressure channels) and outputs (six servo
+valve voltages and the dump valve). The public :meth:`Board.read` and :meth:`Board.write` own
+every shared check; a backend fills only the narrow hooks ``_open``, ``_read``, ``_write`` and
+``_close``, so it cannot forget a check it never has to write (the python-can ``BusABC``
+pattern).
+
+Lifecycle (ros2_control's): ``UNCONFIGURED --configure()--> INACTIVE --activate()--> ACTIVE``,
+``deactivate()`` back to INACTIVE (valves nulled first), ``close()`` to FINALIZED from anywhere.
+``read()`` works when INACTIVE or ACTIVE; ``write()`` only when ACTIVE. A write with a wrong
+shape or a non-finite value is refused with :class:`BoardValueError` *after* the valves have
+been nulled, so a caller's mistake can never leave the platform moving on its last command.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+from stewartd.errors import StewartdError
+
+if TYPE_CHECKING:
+    from stewartd.config import RigConfig
+
+
+class HALError(StewartdError):
+    """Base of the errors a board raises."""
+
+
+class BoardStateError(HALError, RuntimeError):
+    """Raised when a call does not fit the board's lifecycle state (e.g. write before activate)."""
+
+
+class BoardValueError(HALError, ValueError):
+    """Raised when a command is malformed (shape, NaN, infinity). The valves are nulled first."""
+
+
+class BoardIOError(HALError, OSError):
+    """Raised when the board cannot be reached or answers garbage (drivers)."""
+
+
+class BoardState(Enum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FINALIZED = "finalized"
+
+
+@dataclass(frozen=True, slots=True)
+class ADSample:
+    """One read of every AD channel: ``volts`` (6 LVDTs, then the pressure channels) taken at
+    ``time_s`` on the board's clock (the simulation clock for SIL)."""
+
+    time_s: float
+    volts: np.ndarray
+
+
+class Board(ABC):
+    """A DAQ board behind the HAL. Subclasses set ``name`` and fill the hooks."""
+
+    name: ClassVar[str] = "abstract"
+
+    def __init__(self, rig: "RigConfig"):
+        self.rig = rig
+        self.state = BoardState.UNCONFIGURED
+        self.channels = 6 + rig.io.pressure_channels
+        self._da_lo, self._da_hi = rig.io.da_range_v
+        self._null = np.zeros(6)
+        self.writes = 0
+        self.refused_writes = 0
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def configure(self) -> None:
+        if self.state is not BoardState.UNCONFIGURED:
+            raise BoardStateError(f"{self.name}: configure() needs UNCONFIGURED, board is {self.state.name}")
+        self._open()
+        self.state = BoardState.INACTIVE
+
+    def activate(self) -> None:
+        if self.state is not BoardState.INACTIVE:
+            raise BoardStateError(f"{self.name}: activate() needs INACTIVE, board is {self.state.name}")
+        self.state = BoardState.ACTIVE
+
+    def deactivate(self) -> None:
+        if self.state is BoardState.ACTIVE:
+            self._write(self._null, False)
+            self.state = BoardState.INACTIVE
+
+    def close(self) -> None:
+        if self.state is BoardState.ACTIVE:
+            self._write(self._null, False)
+        if self.state in (BoardState.ACTIVE, BoardState.INACTIVE):
+            self._close()
+        self.state = BoardState.FINALIZED
+
+    def __enter__(self) -> "Board":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- I/O -------------------------------------------------------------------------------
+
+    def read(self) -> ADSample:
+        """Read every AD channel. Raises :class:`BoardStateError` unless INACTIVE or ACTIVE, and
+        :class:`BoardIOError` if the backend returns the wrong number of channels or NaN."""
+        if self.state not in (BoardState.INACTIVE, BoardState.ACTIVE):
+            raise BoardStateError(f"{self.name}: read() needs INACTIVE or ACTIVE, board is {self.state.name}")
+        time_s, volts = self._read()
+        if volts.shape != (self.channels,) or not np.all(np.isfinite(volts)):
+            raise BoardIOError(f"{self.name}: the board returned {volts.shape} channels or "
+                               f"non-finite values; {self.channels} finite volts expected")
+        return ADSample(float(time_s), volts)
+
+    def write(self, valve_v, dump_open: bool = False) -> np.ndarray:
+        """Write six valve voltages (clipped to the DA range) and the dump valve. Returns the
+        volts written. A malformed command nulls the valves, then raises BoardValueError."""
+        if self.state is not BoardState.ACTIVE:
+            raise BoardStateError(f"{self.name}: write() needs ACTIVE, board is {self.state.name}")
+        v = np.asarray(valve_v, dtype=float) if not isinstance(valve_v, np.ndarray) else valve_v
+        if v.shape != (6,) or not math.isfinite(float(v @ v)):
+            self.refused_writes += 1
+            self._write(self._null, bool(dump_open))
+            raise BoardValueError(f"{self.name}: valve command must be six finite volts, got "
+                                  f"{np.asarray(valve_v).tolist()!r}; valves nulled")
+        v = np.clip(v, self._da_lo, self._da_hi)
+        self._write(v, bool(dump_open))
+        self.writes += 1
+        return v
+
+    # -- hooks -----------------------------------------------------------------------------
+
+    def _open(self) -> None:
+        """Open the device (port, bus, plant). Default: nothing."""
+
+    @abstractmethod
+    def _read(self) -> tuple[float, np.ndarray]:
+        """Return (time_s, volts) for every AD channel."""
+
+    @abstractmethod
+    def _write(self, valve_v: np.ndarray, dump_open: bool) -> None:
+        """Drive the DA outputs with checked, clipped volts."""
+
+    def _close(self) -> None:
+        """Release the device. Default: nothing."""

@@ -1,0 +1,53 @@
+"""Backends by name: ``backend = "sil"`` in config or ``--backend sil`` on the command line.
+
+The table maps a name to (module, class) and imports the module only when that backend is
+asked for, so a missing vendor library (or numba, for ``sil``) breaks only its own backend,
+with an error that names it. Third-party boards register through the entry-point group
+``stewartd.hal``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import entry_points
+
+from hal.base import Board, HALError
+
+BACKENDS: dict[str, tuple[str, str]] = {
+    "sil": ("hal.sil.board", "SilBoard"),
+}
+
+
+class BackendNotFound(HALError, LookupError):
+    """Raised for a backend name that is neither built in nor registered."""
+
+
+class BackendUnavailable(HALError, ImportError):
+    """Raised when a known backend cannot be imported (a library it needs is missing)."""
+
+
+def known_backends() -> list[str]:
+    names = set(BACKENDS)
+    names.update(ep.name for ep in entry_points(group="stewartd.hal"))
+    return sorted(names)
+
+
+def board_class(name: str) -> type[Board]:
+    if name in BACKENDS:
+        module_name, class_name = BACKENDS[name]
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as err:
+            raise BackendUnavailable(f"HAL backend {name!r} cannot load: {err}") from err
+        return getattr(module, class_name)
+    for ep in entry_points(group="stewartd.hal"):
+        if ep.name == name:
+            return ep.load()
+    raise BackendNotFound(f"unknown HAL backend {name!r}; known: {', '.join(known_backends())}")
+
+
+def open_board(name: str, rig, **options) -> Board:
+    """Build, configure and return the board ``name`` for ``rig`` (INACTIVE: ready to read)."""
+    board = board_class(name)(rig, **options)
+    board.configure()
+    return board

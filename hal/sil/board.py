@@ -1,0 +1,42 @@
+"""The SIL plant as a HAL board (backend name ``sil``).
+
+Writes go to the plant's DA at the start of the next simulated period; :meth:`SilBoard.advance`
+steps the plant by one period in lockstep (the loop's ``lockstep`` clock calls it). A period
+without a write is a period without a DA update: the plant's board watchdog nulls the valves
+after ``io.watchdog_s``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hal.base import Board
+from hal.sil.plant import Fault, HydraulicPlant, PlantOverrides
+
+
+class SilBoard(Board):
+    name = "sil"
+
+    def __init__(self, rig, seed: int = 0, overrides: PlantOverrides | None = None,
+                 initial_pose=None, faults: tuple[Fault, ...] = ()):
+        super().__init__(rig)
+        self._plant_args = dict(seed=seed, overrides=overrides, initial_pose=initial_pose,
+                                faults=faults)
+        self.plant: HydraulicPlant | None = None
+        self._pending: np.ndarray | None = None
+        self._dump = False
+
+    def _open(self) -> None:
+        self.plant = HydraulicPlant(self.rig, **self._plant_args)
+
+    def _read(self):
+        return self.plant.time_s, self.plant.read()
+
+    def _write(self, valve_v, dump_open):
+        self._pending = valve_v.copy()
+        self._dump = dump_open
+
+    def advance(self, dt_s: float) -> None:
+        """Step the plant by ``dt_s`` with the last written command (lockstep clock)."""
+        self.plant.step(self._pending, dt_s, dump_open=self._dump)
+        self._pending = None
