@@ -354,11 +354,11 @@ def advance_leg_stand(s, par, mass_kg, load_n, valve_frac, n_sub, dt, flow):
 
 
 @njit(cache=True)
-def advance(s, par, B, P, valve_frac, stuck, n_sub, dt, flow, work):
+def advance(s, par, B, P, valve_frac, stuck, n_sub, dt, flow, wrench):
     """Advance the state by ``n_sub`` substeps of ``dt`` with the spool targets ``valve_frac``
     (fraction of full opening, already DA-quantised and clipped); ``stuck[i]`` not NaN pins
-    spool i's target. ``flow`` accumulates the oil bookkeeping; ``work`` is scratch (unused
-    slots are harmless)."""
+    spool i's target. ``flow`` accumulates the oil bookkeeping; ``wrench`` (6,) is an external
+    generalized force on the platform (N along u, v, w; N m per rad of alpha, beta, gamma)."""
     R = np.empty((3, 3))
     dR = np.empty((3, 3, 3))
     y = np.empty(6)
@@ -392,7 +392,7 @@ def advance(s, par, B, P, valve_frac, stuck, n_sub, dt, flow, work):
                     - mrod * par[P_G] * n[2, i])
         rigid_body(q, qd, par, R, M, h)
         for a in range(6):
-            acc = -h[a]
+            acc = wrench[a] - h[a]
             for i in range(6):
                 acc += J[i, a] * F[i]
             rhs[a] = acc

@@ -134,7 +134,7 @@ class HydraulicPlant:
         self._par = self._parameters(rig, self.overrides)
         self._state = np.zeros(K.N_STATE)
         self._flow = np.zeros(K.N_FLOW)
-        self._work = np.zeros(8)
+        self._wrench = np.zeros(6)
         io = rig.io
         self._da_lo, self._da_hi = io.da_range_v
         self._da_step = io.da_step_v
@@ -300,8 +300,9 @@ class HydraulicPlant:
             bias = self.null_bias_v(pose, s[K.S_PS])
             self._valve_v = self._quantise_da(bias)
             self._valve_frac = self._valve_v / self._valve_full_v
-            for i in range(6):
-                s[K.S_PA + i], s[K.S_PB + i] = self._rest_pressures(self._valve_frac[i], s[K.S_PS])
+            for i in range(6):  # pressures that carry the load exactly (at the unquantised bias)
+                s[K.S_PA + i], s[K.S_PB + i] = self._rest_pressures(bias[i] / self._valve_full_v,
+                                                                    s[K.S_PS])
         s[K.S_SPOOL:K.S_SPOOL + 6] = self._valve_frac
         self._initial_bias_v = bias
 
@@ -359,9 +360,18 @@ class HydraulicPlant:
         self._activate_faults()
         n_sub = max(1, math.ceil(dt_s / self._max_sub - 1e-9))
         K.advance(self._state, self._par, self._B, self._P, self._valve_frac, self._stuck, n_sub,
-                  dt_s / n_sub, self._flow, self._work)
+                  dt_s / n_sub, self._flow, self._wrench)
         if valve_v is None:
             self._since_update_s += dt_s
+
+    def set_external_wrench(self, wrench) -> None:
+        """A constant external load on the platform from now on (a payload shifting, a person
+        stepping on): generalized forces ``[F_u, F_v, F_w, T_alpha, T_beta, T_gamma]`` in N and
+        N m per rad of the Euler angles, z up. For tests and rehearsals."""
+        w = np.asarray(wrench, dtype=float)
+        if w.shape != (6,) or not np.all(np.isfinite(w)):
+            raise PlantError(f"the external wrench must be six finite numbers, got {wrench!r}")
+        self._wrench[:] = w
 
     @property
     def time_s(self) -> float:
