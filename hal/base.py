@@ -126,7 +126,8 @@ class Board(ABC):
         if self.state is not BoardState.ACTIVE:
             raise BoardStateError(f"{self.name}: write() needs ACTIVE, board is {self.state.name}")
         v = np.asarray(valve_v, dtype=float) if not isinstance(valve_v, np.ndarray) else valve_v
-        if v.shape != (6,) or not math.isfinite(float(v @ v)):
+        # max/min are NaN if any entry is; unlike a sum of squares they cannot overflow
+        if v.shape != (6,) or not (math.isfinite(v.max()) and math.isfinite(v.min())):
             self.refused_writes += 1
             self._write(self._null, bool(dump_open))
             raise BoardValueError(f"{self.name}: valve command must be six finite volts, got "

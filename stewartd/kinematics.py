@@ -165,14 +165,14 @@ class KinematicsSolver:
         the result says so and carries the last iterate.
         """
         target = np.asarray(lengths, dtype=float)
-        # min() is NaN when any entry is, and NaN > 0 is False; the dot product is inf for an inf.
-        if target.shape != (6,) or not (target.min() > 0 and math.isfinite(target @ target)):
+        # min() is NaN when any entry is, and NaN > 0 is False; max() catches +inf.
+        if target.shape != (6,) or not (target.min() > 0 and math.isfinite(target.max())):
             result = ForwardResult(np.full(6, np.nan), 0, math.inf, False,
                                    f"leg lengths must be six finite positive numbers, got {target!r}")
             self.last = result
             return result
         q = self.neutral_pose if guess is None else np.asarray(guess, dtype=float)
-        if q.shape != (6,) or not math.isfinite(q @ q):
+        if q.shape != (6,) or not (math.isfinite(q.max()) and math.isfinite(q.min())):
             q = self.neutral_pose  # a useless guess: start from neutral (q is never modified)
         tol2 = self.tolerance_m**2
         y, n, W = self._legs_with_derivatives(q)

@@ -441,3 +441,57 @@ def measure(s, par, B, P, y, yd):
         for k in range(6):
             v += J[i, k] * s[S_QD + k]
         yd[i] = v
+
+
+# -- converters -------------------------------------------------------------------------------
+# io vector indices: DA range and step, AD range start, step and top code, LVDT and pressure
+# scalings (volts = offset + gain * value), noise RMS of LVDT and pressure channels (volts)
+IO_DA_LO, IO_DA_HI, IO_DA_STEP, IO_DA_CODES, IO_DA_FULL = range(5)
+IO_AD_LO, IO_AD_STEP, IO_AD_CODES, IO_LV_OFF, IO_LV_GAIN, IO_P_OFF, IO_P_GAIN = range(5, 12)
+IO_LV_NOISE, IO_P_NOISE = 12, 13
+N_IO = 14
+
+
+@njit(cache=True)
+def da_quantise(v, io, out_v, out_frac):
+    """DA conversion of six valve volts: clip to the range, round to the nearest code.
+    Returns False (and leaves the outputs alone) if any value is not finite."""
+    for i in range(6):
+        if not math.isfinite(v[i]):
+            return False
+    lo, hi, step, codes, full = io[IO_DA_LO], io[IO_DA_HI], io[IO_DA_STEP], io[IO_DA_CODES], io[IO_DA_FULL]
+    for i in range(6):
+        x = min(max(v[i], lo), hi)
+        c = min(max(round((x - lo) / step), 0.0), codes)
+        out_v[i] = lo + c * step
+        out_frac[i] = out_v[i] / full
+    return True
+
+
+@njit(cache=True)
+def sense(s, par, B, P, io, normal, burst_rms, lvdt_break, lvdt_frozen, out):
+    """AD conversion of every channel into ``out`` (20,): six LVDTs, chambers A1, B1, ...,
+    A6, B6, supply, return. ``normal`` holds 40 standard normal draws (20 for the sensors'
+    own noise, 20 for a noise burst of ``burst_rms`` volts); a broken LVDT reads the top rail,
+    a frozen one (not NaN) its frozen volts."""
+    y = np.empty(6)
+    yd = np.empty(6)
+    measure(s, par, B, P, y, yd)
+    for i in range(6):
+        out[i] = io[IO_LV_OFF] + io[IO_LV_GAIN] * y[i] + io[IO_LV_NOISE] * normal[i]
+        out[6 + 2 * i] = io[IO_P_OFF] + io[IO_P_GAIN] * s[S_PA + i] + io[IO_P_NOISE] * normal[6 + 2 * i]
+        out[7 + 2 * i] = io[IO_P_OFF] + io[IO_P_GAIN] * s[S_PB + i] + io[IO_P_NOISE] * normal[7 + 2 * i]
+    out[18] = io[IO_P_OFF] + io[IO_P_GAIN] * s[S_PS] + io[IO_P_NOISE] * normal[18]
+    out[19] = io[IO_P_OFF] + io[IO_P_GAIN] * par[P_PT] + io[IO_P_NOISE] * normal[19]
+    if burst_rms > 0.0:
+        for k in range(20):
+            out[k] += burst_rms * normal[20 + k]
+    lo, step, codes = io[IO_AD_LO], io[IO_AD_STEP], io[IO_AD_CODES]
+    for i in range(6):
+        if lvdt_frozen[i] == lvdt_frozen[i]:
+            out[i] = lvdt_frozen[i]
+        if lvdt_break[i]:
+            out[i] = lo + codes * step
+    for k in range(20):
+        c = min(max(round((out[k] - lo) / step), 0.0), codes)
+        out[k] = lo + c * step

@@ -169,8 +169,16 @@ class HydraulicPlant:
         pvlo, pvhi = io.pressure_range_v
         self._p_gain = (pvhi - pvlo) / (phi - plo)
         self._p_offset = pvlo - plo * self._p_gain
-        self._noise = np.concatenate([np.full(6, rig.sil.lvdt_noise_m * self._lvdt_gain),
-                                      np.full(14, rig.sil.pressure_noise_pa * self._p_gain)])
+        self._io = np.zeros(K.N_IO)
+        self._io[[K.IO_DA_LO, K.IO_DA_HI, K.IO_DA_STEP, K.IO_DA_CODES, K.IO_DA_FULL]] = (
+            self._da_lo, self._da_hi, self._da_step, self._da_codes, self._valve_full_v)
+        self._io[[K.IO_AD_LO, K.IO_AD_STEP, K.IO_AD_CODES]] = self._ad_lo, self._ad_step, self._ad_codes
+        self._io[[K.IO_LV_OFF, K.IO_LV_GAIN, K.IO_P_OFF, K.IO_P_GAIN]] = (
+            self._lvdt_offset, self._lvdt_gain, self._p_offset, self._p_gain)
+        self._io[K.IO_LV_NOISE] = rig.sil.lvdt_noise_m * self._lvdt_gain
+        self._io[K.IO_P_NOISE] = rig.sil.pressure_noise_pa * self._p_gain
+        self._normal = np.empty((0, 40))
+        self._normal_i = 0
         self._init_state(np.zeros(6) if initial_pose is None else np.asarray(initial_pose, float))
 
     # -- set-up --------------------------------------------------------------------------------
@@ -309,8 +317,9 @@ class HydraulicPlant:
     # -- I/O -----------------------------------------------------------------------------------
 
     def _quantise_da(self, valve_v: np.ndarray) -> np.ndarray:
-        codes = np.rint((np.clip(valve_v, self._da_lo, self._da_hi) - self._da_lo) / self._da_step)
-        return self._da_lo + np.clip(codes, 0, self._da_codes) * self._da_step
+        out, frac = np.empty(6), np.empty(6)
+        K.da_quantise(np.asarray(valve_v, dtype=float), self._io, out, frac)
+        return out
 
     def schedule(self, fault: Fault) -> None:
         """Switch ``fault`` on when simulated time reaches ``fault.at_s``."""
@@ -345,19 +354,18 @@ class HydraulicPlant:
         if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
             raise PlantError(f"dt_s must be a positive time, got {dt_s!r}")
         if valve_v is not None:
-            v = np.asarray(valve_v, dtype=float)
-            if v.shape != (6,) or not np.all(np.isfinite(v)):
+            v = valve_v if isinstance(valve_v, np.ndarray) and valve_v.dtype == np.float64 \
+                else np.asarray(valve_v, dtype=float)
+            if v.shape != (6,) or not K.da_quantise(v, self._io, self._valve_v, self._valve_frac):
                 raise PlantError(f"valve_v must be six finite volts, got {valve_v!r}")
-            self._valve_v = self._quantise_da(v)
-            self._valve_frac = self._valve_v / self._valve_full_v
             self._since_update_s = 0.0
         elif self._since_update_s >= self._watchdog_s and self._valve_v.any():
-            self._valve_v = self._quantise_da(np.zeros(6))
-            self._valve_frac = self._valve_v / self._valve_full_v
+            K.da_quantise(np.zeros(6), self._io, self._valve_v, self._valve_frac)
         if dump_open is not None:
             self._dump = bool(dump_open)
             self._par[K.P_DUMP] = 1.0 if self._dump else 0.0
-        self._activate_faults()
+        if self._faults.pending:
+            self._activate_faults()
         n_sub = max(1, math.ceil(dt_s / self._max_sub - 1e-9))
         K.advance(self._state, self._par, self._B, self._P, self._valve_frac, self._stuck, n_sub,
                   dt_s / n_sub, self._flow, self._wrench)
@@ -383,24 +391,15 @@ class HydraulicPlant:
 
     def read(self) -> np.ndarray:
         """AD channel voltages (20,): six LVDTs, then A1, B1, ..., A6, B6, supply, return."""
-        s = self._state
-        v = np.empty(20)
-        v[:6] = self._lvdt_volts()
-        v[6:18:2] = s[K.S_PA:K.S_PA + 6]
-        v[7:18:2] = s[K.S_PB:K.S_PB + 6]
-        v[18] = s[K.S_PS]
-        v[19] = self._par[K.P_PT]
-        v[6:] = self._p_offset + self._p_gain * v[6:]
-        v += self._noise * self._rng.standard_normal(20)
-        if self._noise_until_s > s[K.S_T] - 1e-12 and self._noise_rms_v > 0:
-            v += self._noise_rms_v * self._rng.standard_normal(20)
-        frozen = ~np.isnan(self._lvdt_frozen)
-        if frozen.any():
-            v[:6][frozen] = self._lvdt_frozen[frozen]
-        if self._lvdt_break.any():
-            v[:6][self._lvdt_break] = self._ad_lo + self._ad_codes * self._ad_step
-        codes = np.clip(np.rint((v - self._ad_lo) / self._ad_step), 0, self._ad_codes)
-        out = self._ad_lo + codes * self._ad_step
+        if self._normal_i >= len(self._normal):
+            self._normal = self._rng.standard_normal((1000, 40))
+            self._normal_i = 0
+        normal = self._normal[self._normal_i]
+        self._normal_i += 1
+        burst = self._noise_rms_v if self._noise_until_s > self._state[K.S_T] - 1e-12 else 0.0
+        out = np.empty(20)
+        K.sense(self._state, self._par, self._B, self._P, self._io, normal, burst,
+                self._lvdt_break, self._lvdt_frozen, out)
         if self._delay:
             self._delay.append(out)
             out = self._delay.pop(0)

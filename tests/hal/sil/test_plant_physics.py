@@ -130,32 +130,35 @@ def test_free_speed_extending_and_retracting(motion_bed):
         assert stand.state.velocity_m_s == pytest.approx(expected, rel=0.15)
 
 
-def oscillation_frequency_hz(signal, dt):
-    x = signal - signal.mean()
-    crossings = np.flatnonzero((x[:-1] < 0) & (x[1:] >= 0))
-    # interpolate the crossing instants
+def oscillation_frequency_hz(signal, dt, periods=4):
+    """Frequency from the first ``periods`` upward zero crossings of the signal about its
+    final value (before Coulomb friction stops the ringing), interpolated between samples."""
+    x = signal - signal[-len(signal) // 4:].mean()
+    crossings = np.flatnonzero((x[:-1] < 0) & (x[1:] >= 0))[: periods + 1]
     frac = -x[crossings] / (x[crossings + 1] - x[crossings])
     times = (crossings + frac) * dt
     return (len(times) - 1) / (times[-1] - times[0])
 
 
-def test_one_leg_hydraulic_natural_frequency(motion_bed):
-    h = motion_bed.hydraulics
-    stroke = motion_bed.legs.stroke_m
+def test_one_leg_hydraulic_natural_frequency(rig):
+    h = rig.hydraulics
+    stroke = rig.legs.stroke_m
     x = 0.57 * stroke  # where RIGS.md puts the lowest frequency
-    m = motion_bed.payload.mass_kg / 6
+    m = rig.payload.mass_kg / 6
     va = h.dead_volume_m3 + h.piston_area_m2 * x
     vb = h.dead_volume_m3 + h.annulus_area_m2 * (stroke - x)
     omega = math.sqrt(h.bulk_modulus_pa / m * (h.piston_area_m2**2 / va + h.annulus_area_m2**2 / vb))
     expected_hz = omega / (2 * math.pi)
-    assert expected_hz == pytest.approx(38, abs=1)  # RIGS.md: about 38 Hz
-    stand = LegTestStand(motion_bed, mass_kg=m, load_n=m * 9.80665, position_m=x)
+    # RIGS.md: about 38 Hz on the motion bed, about 100 Hz on the prototype
+    assert expected_hz == pytest.approx({"motion-bed": 38, "prototype": 100}[rig.rig.name], rel=0.05)
+    stand = LegTestStand(rig, mass_kg=m, load_n=m * 9.80665, position_m=x)
     fine = 1e-4
     for _ in range(int(0.05 / fine)):  # settle on the load
         stand.step(0.0, fine)
-    # A small load step (2 kN, about 0.1 mm of oil spring) with the valve at null: the leg
-    # rings on its oil columns, damped only by the valve's null flow and friction.
-    stand.load_n += 2000.0
+    # A load step (8 kN, about 0.4 mm of oil spring) with the valve at null: the leg rings on
+    # its oil columns, damped by the valve's null flow and by friction, whose 250 N Coulomb
+    # part takes about 4 F_c / k = 0.05 mm of amplitude a cycle.
+    stand.load_n += 8000.0
     pa = []
     for _ in range(int(0.12 / fine)):
         stand.step(0.0, fine)
