@@ -125,16 +125,34 @@ class Board(ABC):
         volts written. A malformed command nulls the valves, then raises BoardValueError."""
         if self.state is not BoardState.ACTIVE:
             raise BoardStateError(f"{self.name}: write() needs ACTIVE, board is {self.state.name}")
-        v = np.asarray(valve_v, dtype=float) if not isinstance(valve_v, np.ndarray) else valve_v
-        # max/min are NaN if any entry is; unlike a sum of squares they cannot overflow
-        if v.shape != (6,) or not (math.isfinite(v.max()) and math.isfinite(v.min())):
+        v = self._as_volts(valve_v)
+        if v is None:
             self.refused_writes += 1
             self._write(self._null, bool(dump_open))
             raise BoardValueError(f"{self.name}: valve command must be six finite volts, got "
-                                  f"{np.asarray(valve_v).tolist()!r}; valves nulled")
+                                  f"{valve_v!r}; valves nulled")
         v = np.clip(v, self._da_lo, self._da_hi)
         self._write(v, bool(dump_open))
         self.writes += 1
+        return v
+
+    @staticmethod
+    def _as_volts(valve_v) -> np.ndarray | None:
+        """Six finite float volts, or None for anything else (strings, ragged or complex input,
+        objects, NaN, infinity, the wrong shape)."""
+        if isinstance(valve_v, np.ndarray) and valve_v.dtype == np.float64:
+            v = valve_v
+        else:
+            try:
+                raw = np.asarray(valve_v)
+                if raw.dtype.kind == "c":  # complex: dropping the imaginary part is no answer
+                    return None
+                v = raw.astype(np.float64)
+            except (TypeError, ValueError):
+                return None
+        # max/min are NaN if any entry is; unlike a sum of squares they cannot overflow
+        if v.shape != (6,) or not (math.isfinite(v.max()) and math.isfinite(v.min())):
+            return None
         return v
 
     # -- hooks -----------------------------------------------------------------------------

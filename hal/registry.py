@@ -39,7 +39,10 @@ def board_class(name: str) -> type[Board]:
             module = importlib.import_module(module_name)
         except ImportError as err:
             raise BackendUnavailable(f"HAL backend {name!r} cannot load: {err}") from err
-        return getattr(module, class_name)
+        try:
+            return getattr(module, class_name)
+        except AttributeError:
+            raise BackendUnavailable(f"HAL backend {name!r}: {module_name} has no {class_name}") from None
     for ep in entry_points(group="stewartd.hal"):
         if ep.name == name:
             return ep.load()
