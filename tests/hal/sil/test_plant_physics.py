@@ -443,3 +443,26 @@ def test_light_prototype_stays_stable_at_full_commands(prototype):
     # bouncing between the cushions is allowed, going through them is not
     assert np.all(t.leg_lengths_m > prototype.legs.min_length_m - 0.02)
     assert np.all(t.leg_lengths_m < prototype.legs.max_length_m + 0.02)
+
+
+def test_end_stops_and_pressure_limits_hold(motion_bed):
+    # Full speed into both end stops: the cushions stop the legs within a few mm, chamber
+    # pressures stay between the vapour floor and a little above the relief setting.
+    h, legs = motion_bed.hydraulics, motion_bed.legs
+    plant = HydraulicPlant(motion_bed, seed=0)
+    lo, hi = [], []
+    # six legs together run on the pump's 70 l/min: 0.066 m/s retracting, 0.044 m/s extending
+    for volts, seconds in ((-10.0, 8.0), (10.0, 20.0)):
+        for k in range(int(seconds / DT)):
+            plant.step(np.full(6, volts), DT)
+            if k % 5:
+                continue
+            t = plant.truth
+            lo.append(min(t.pressure_a_pa.min(), t.pressure_b_pa.min()))
+            hi.append(max(t.pressure_a_pa.max(), t.pressure_b_pa.max()))
+            assert np.all(t.leg_lengths_m > legs.min_length_m - 0.005)
+            assert np.all(t.leg_lengths_m < legs.max_length_m + 0.005)
+        end = legs.min_length_m if volts < 0 else legs.max_length_m
+        np.testing.assert_allclose(plant.truth.leg_lengths_m, end, atol=0.005)  # on the stop
+    assert min(lo) >= motion_bed.sil.vapour_pressure_pa
+    assert max(hi) < h.relief_pa + 5e5
