@@ -180,6 +180,8 @@ class Workspace(_Section):
 
     leg_margin_m: NonNegative = Field(description="distance kept from each stroke end")
     max_condition_number: Annotated[float, Field(gt=1, **_F)]
+    max_leg_speed_m_s: Positive = Field(description="fastest leg speed a profile may ask for")
+    max_leg_accel_m_s2: Positive = Field(description="largest leg acceleration a profile may ask for")
     bound_samples: PositiveInt = 4000
     bound_seed: Annotated[int, Field(ge=0, strict=True)] = 0
 
@@ -340,17 +342,32 @@ class Sil(_Section):
 
 
 class Controller(_Section):
-    """Controller selection and gains (the paper's Sec. 5 values unless tuned)."""
+    """Controller selection and gains (PAPER-NOTES sections 6-8)."""
 
     name: Literal["pd", "robust-lyapunov", "robust-geometric"]
-    kp_n_m: Positive
-    kv_n_s_m: Positive
-    eps: Positive
-    s1_per_s: Positive
-    eps1: Positive
+    kp_n_m: Positive = Field(description="position gain Kp (law 1, PD) and Kp1 (law 2)")
+    kv_n_s_m: Positive = Field(description="velocity gain Kv (law 1, PD) and Kv1 (law 2)")
+    eps: Positive = Field(description="boundary layer of law 1 (epsilon)")
+    s1_per_s: Positive = Field(description="S1 of law 2 (diagonal, the same on every leg)")
+    eps1: Positive = Field(description="boundary layer of law 2 (epsilon_1)")
+    q_lyap: Positive = Field(default=1.0, description="Q of the Lyapunov equation, times I")
     force_scale_n_per_v: Positive | None = Field(
         default=None,
         description="leg force per valve volt; default: supply_pa * piston_area_m2 / da full scale")
+
+
+class Estimator(_Section):
+    """Leg velocity from the quantised LVDT signal (the rig has no velocity sensor)."""
+
+    kind: Literal["filtered-derivative", "raw-difference"]
+    cutoff_hz: Positive = Field(description="bandwidth of the filtered derivative")
+    damping: Annotated[float, Field(gt=0, le=2, **_F)] = 0.7071
+
+
+class Trajectory(_Section):
+    """How profiles start and end."""
+
+    ramp_s: Positive = Field(description="ramp-in and ramp-out time of a profile")
 
 
 class Kinematics(_Section):
@@ -389,6 +406,8 @@ class RigConfig(_Section):
     kinematics: Kinematics
     loop: Loop
     sil: Sil
+    estimator: Estimator
+    trajectory: Trajectory
 
     # Derived data: computed once, on first use (the model is frozen, so it cannot go stale).
 
