@@ -468,7 +468,7 @@ def _key_path(loc: tuple) -> str:
     return ".".join(parts)
 
 
-def _problems_from(err: ValidationError) -> list[tuple[str, str]]:
+def validation_problems(err: ValidationError) -> list[tuple[str, str]]:
     problems = []
     for e in err.errors(include_url=False):
         loc = tuple(e["loc"])
@@ -554,7 +554,7 @@ def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
     try:
         rig = RigConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(source, _problems_from(err)) from None
+        raise ConfigError(source, validation_problems(err)) from None
     problems = validate_rig(rig)
     if problems:
         raise ConfigError(source, problems)

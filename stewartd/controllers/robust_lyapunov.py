@@ -1,0 +1,37 @@
+"""Robust control law 1, quadratic Lyapunov function (PAPER-NOTES section 6, eq. 24-27).
+
+``u = -K z + p`` with ``z = [e, e_dot]``, ``K = [Kp, Kv]``; ``mu = B_bar^T P z rho_bar``;
+``p = -(mu / |mu|) rho_bar`` if ``|mu| > eps`` else ``-(mu / eps) rho_bar``. P solves
+``P A_bar + A_bar^T P = -Q`` once, in the design; ``rho_bar(e, e_dot)`` is the design's bound.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from stewartd.controllers.base import Controller, boundary_layer
+
+
+class RobustLyapunovController(Controller):
+    name = "robust-lyapunov"
+    needs_design = True
+
+    def __init__(self, rig, design=None):
+        super().__init__(rig, design)
+        if not design.assumption2:
+            raise ValueError(f"robust-lyapunov needs Assumption 2 (lambda_E < 1); the design "
+                             f"over {design.region} has lambda_E = {design.lambda_E:.3f}")
+        self.K = design.K
+        self.BtP = design.PB.T.copy()  # B_bar^T P (6, 12)
+        self.eps = rig.controller.eps
+        self._z = np.zeros(12)
+
+    def _force(self, y, y_dot, y_d, y_dot_d, y_ddot_d):
+        z = self._z
+        z[:6] = y - y_d
+        z[6:] = y_dot - y_dot_d
+        rho_bar = self.design.rho_bar(math.sqrt(float(z[6:] @ z[6:])))
+        mu = (self.BtP @ z) * rho_bar
+        return -(self.K @ z) + boundary_layer(mu, self.eps, rho_bar)

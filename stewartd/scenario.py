@@ -1,0 +1,211 @@
+"""Scenarios: what to run in SIL (profile, plant-side overrides, faults), from TOML.
+
+A scenario file (or a built-in name: ``paper-angular``, ``paper-translational``,
+``paper-angular-heavy``, ``prototype-angular``, shipped in ``stewartd/scenarios/``)::
+
+    duration_s = 30
+    rig = "motion-bed"            # optional: refused on another rig
+    [plant]                       # plant-side overrides; the controller keeps its nominal model
+    mass_scale = 1.5
+    [profile.roll]                # any of surge, sway, heave (amplitudes_m), roll, pitch, yaw (amplitudes_deg)
+    amplitudes_deg = [1.0, 0.5]
+    frequencies_hz = [0.2, 0.6]
+    phases_deg = [0.0, 0.0]       # optional
+    [profile]
+    csv = "poses.csv"             # or: playback of a CSV of timed poses (instead of sines)
+    [[faults]]
+    at_s = 12.0
+    kind = "lvdt_break"
+    leg = 3
+
+Unknown keys and bad values are refused with the file and the key path. The profile runs for
+``duration_s`` after a ramp-in inside its first ``trajectory.ramp_s``; a ramp-out of
+``trajectory.ramp_s`` follows, so the analysis window ``[5 s, duration_s]`` is untouched by it.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from stewartd.config import NonNegative, Positive, Real, validation_problems
+from stewartd.errors import StewartdError
+from stewartd.workspace import AXES
+
+BUILT_IN = ("paper-angular", "paper-translational", "paper-angular-heavy", "prototype-angular")
+_TRANSLATION = ("surge", "sway", "heave")
+
+
+class ScenarioError(StewartdError, ValueError):
+    """A scenario file or name that cannot be used; the message names the file and key path."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AxisSines(_Model):
+    amplitudes_m: list[Real] | None = None
+    amplitudes_deg: list[Real] | None = None
+    frequencies_hz: list[Positive]
+    phases_deg: list[Real] | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        amps = self.amplitudes_m if self.amplitudes_m is not None else self.amplitudes_deg
+        problems = []
+        if (self.amplitudes_m is None) == (self.amplitudes_deg is None):
+            problems.append("amplitudes_m: give exactly one of amplitudes_m and amplitudes_deg")
+        elif len(amps) != len(self.frequencies_hz):
+            problems.append(f"frequencies_hz: {len(self.frequencies_hz)} frequencies for "
+                            f"{len(amps)} amplitudes")
+        if self.phases_deg is not None and len(self.phases_deg) != len(self.frequencies_hz):
+            problems.append(f"phases_deg: {len(self.phases_deg)} phases for "
+                            f"{len(self.frequencies_hz)} frequencies")
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+
+class ProfileSpec(_Model):
+    surge: AxisSines | None = None
+    sway: AxisSines | None = None
+    heave: AxisSines | None = None
+    roll: AxisSines | None = None
+    pitch: AxisSines | None = None
+    yaw: AxisSines | None = None
+    csv: str | None = None
+
+    @model_validator(mode="after")
+    def _one_kind(self):
+        sines = [a for a in AXES if getattr(self, a) is not None]
+        if self.csv is not None and sines:
+            raise ValueError("csv: a CSV profile cannot be combined with sines on "
+                             + ", ".join(sines))
+        if self.csv is None and not sines:
+            raise ValueError("no axis is excited: give [profile.<axis>] sines or profile.csv")
+        for a in sines:
+            spec = getattr(self, a)
+            if a in _TRANSLATION and spec.amplitudes_deg is not None:
+                raise ValueError(f"{a}: a translation takes amplitudes_m, not amplitudes_deg")
+            if a not in _TRANSLATION and spec.amplitudes_m is not None:
+                raise ValueError(f"{a}: an angle takes amplitudes_deg, not amplitudes_m")
+        return self
+
+
+class PlantSpec(_Model):
+    mass_scale: Positive = 1.0
+    inertia_scale: Positive = 1.0
+    com_offset_m: tuple[Real, Real, Real] | None = None
+    bulk_modulus_pa: Positive | None = None
+    dead_volume_m3: Positive | None = None
+
+
+class FaultSpec(_Model):
+    at_s: NonNegative
+    kind: Literal["lvdt_break", "lvdt_stuck", "valve_stuck", "supply_loss", "noise_burst"]
+    leg: Annotated[int, Field(ge=1, le=6, strict=True)] | None = None
+    offset_v: Real = 0.0
+    duration_s: NonNegative = 0.0
+    rms_v: NonNegative = 0.0
+
+    @model_validator(mode="after")
+    def _needs(self):
+        if self.kind in ("lvdt_break", "lvdt_stuck", "valve_stuck") and self.leg is None:
+            raise ValueError(f"leg: fault {self.kind} needs the leg (1-6)")
+        if self.kind == "noise_burst" and not (self.duration_s > 0 and self.rms_v > 0):
+            raise ValueError("duration_s: a noise_burst needs duration_s > 0 and rms_v > 0")
+        return self
+
+
+class Scenario(_Model):
+    duration_s: Annotated[float, Field(gt=0, le=3600, strict=True, allow_inf_nan=False)]
+    description: str = ""
+    rig: str | None = None
+    plant: PlantSpec = PlantSpec()
+    profile: ProfileSpec
+    faults: list[FaultSpec] = []
+    name: str = Field(default="", exclude=True)
+    source: str = Field(default="", exclude=True)
+
+    def excited_axes(self) -> dict[str, list[float]]:
+        """Axis name -> its frequencies (Hz), for the sines; empty for a CSV profile."""
+        return {a: list(getattr(self.profile, a).frequencies_hz) for a in AXES
+                if getattr(self.profile, a) is not None}
+
+    def plant_overrides(self):
+        from hal.sil import PlantOverrides
+
+        p = self.plant
+        return PlantOverrides(p.mass_scale, p.inertia_scale, p.com_offset_m, p.bulk_modulus_pa,
+                              p.dead_volume_m3)
+
+    def plant_faults(self):
+        from hal.sil import Fault
+
+        return tuple(Fault(f.kind, f.at_s, f.leg, f.offset_v, f.duration_s, f.rms_v)
+                     for f in self.faults)
+
+    def build_profile(self, ramp_s: float, duration_s: float | None = None):
+        """The pose profile: sines (or the CSV) for the duration, ramped in over its first
+        ``ramp_s`` and out over ``ramp_s`` after it."""
+        from stewartd import trajectory as tr
+
+        total = (self.duration_s if duration_s is None else duration_s) + ramp_s
+        if self.profile.csv is not None:
+            path = Path(self.profile.csv)
+            if not path.is_absolute() and self.source:
+                path = Path(self.source).parent / path
+            base = tr.CsvProfile.from_file(path)
+            return tr.Ramped(base, ramp_s) if base.duration_s >= 2 * ramp_s else base
+        axes = {}
+        for a in AXES:
+            spec = getattr(self.profile, a)
+            if spec is None:
+                continue
+            amps = (np.array(spec.amplitudes_m) if spec.amplitudes_m is not None
+                    else np.radians(spec.amplitudes_deg))
+            phases = np.radians(spec.phases_deg) if spec.phases_deg is not None else np.zeros(len(amps))
+            axes[a] = (amps, np.array(spec.frequencies_hz), phases)
+        return tr.Ramped(tr.SineProfile(axes, total), ramp_s)
+
+
+def parse_scenario(data: dict, source: str, name: str = "") -> Scenario:
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as err:
+        problems = validation_problems(err)
+        raise ScenarioError("\n".join(f"{source}: {k}: {r}" if k else f"{source}: {r}"
+                                      for k, r in problems)) from None
+    return sc.model_copy(update={"name": name or Path(source).stem, "source": source})
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a scenario TOML file."""
+    if name_or_path in BUILT_IN:
+        text = resources.files("stewartd.scenarios").joinpath(f"{name_or_path}.toml").read_text()
+        source = f"<built-in {name_or_path}>"
+        return parse_scenario(tomllib.loads(text), source, name_or_path)
+    path = Path(name_or_path)
+    if not path.exists():
+        raise ScenarioError(f"{name_or_path}: no such scenario file, and not a built-in "
+                            f"scenario ({', '.join(BUILT_IN)})")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    except OSError as err:
+        raise ScenarioError(f"{path}: cannot read: {err.strerror or err}") from None
+    return parse_scenario(data, str(path), path.stem)
+
+
+def check_rig(scenario: Scenario, rig) -> None:
+    if scenario.rig is not None and scenario.rig != rig.rig.name:
+        raise ScenarioError(f"{scenario.source}: rig: scenario {scenario.name!r} is for rig "
+                            f"{scenario.rig!r}, the configuration is {rig.rig.name!r}")
+

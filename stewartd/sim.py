@@ -1,0 +1,169 @@
+"""The SIL scenario runner: a controller against ``hal.sil`` in lockstep, measured the way
+ACCEPTANCE.md says.
+
+One cycle (period ``1 / loop.rate_hz``): read the board (AD volts at t_k) -> leg lengths ->
+velocity estimate -> controller with the trajectory sample k -> write the valves -> advance the
+plant one period. The command computed from the sample at t_k drives the valves over
+[t_k, t_k+1], as on a real rig with a one-period computation.
+
+The measured pose is forward kinematics of the measured (quantised) leg lengths, warm-started
+from the previous cycle's pose; the true pose comes from the plant (``truth``, test-only data)
+and is reported beside it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from stewartd import metrics
+from stewartd.channels import ChannelMap
+from stewartd.controllers import controller_class
+from stewartd.design import Design, compute_design
+from stewartd.estimator import VelocityEstimator
+from stewartd.kinematics import solve_forward
+from stewartd.scenario import Scenario, check_rig
+from stewartd.trajectory import LegTrajectory, check_trajectory, sample
+from stewartd.workspace import AXES
+
+if TYPE_CHECKING:
+    from stewartd.config import RigConfig
+
+ANGULAR = {"roll", "pitch", "yaw"}
+SETTLE_S = 5.0
+
+
+@dataclass
+class SimRecord:
+    """Arrays of one run, one row per cycle."""
+
+    t_s: np.ndarray
+    y_m: np.ndarray  # measured leg lengths
+    y_true: np.ndarray
+    y_d: np.ndarray
+    valve_v: np.ndarray
+    pose_cmd: np.ndarray
+    pose_meas: np.ndarray
+    pose_true: np.ndarray
+    compute_s: np.ndarray
+    supply_pa: np.ndarray
+
+
+@dataclass
+class SimResult:
+    controller: str
+    scenario: str
+    record: SimRecord
+    design: Design | None
+    summary: dict = field(default_factory=dict)
+
+
+def design_for(rig: "RigConfig", traj: LegTrajectory) -> Design:
+    """Bounds for the region the trajectory visits (the paper's rho depends on the bounds of
+    y_dot_d and y_ddot_d; the whole workspace violates Assumption 2 on the reference rigs)."""
+    v_max = float(np.linalg.norm(traj.yd_d, axis=1).max())
+    a_max = float(np.linalg.norm(traj.ydd_d, axis=1).max())
+    return compute_design(rig, poses=traj.pose, v_max=v_max, a_max=a_max, samples=400)
+
+
+def run_scenario(rig: "RigConfig", scenario: Scenario, controller: str | None = None,
+                 seed: int = 0, duration_s: float | None = None) -> SimResult:
+    from hal.sil.board import SilBoard
+
+    check_rig(scenario, rig)
+    name = controller or rig.controller.name
+    cls = controller_class(name)
+    dt = 1.0 / rig.loop.rate_hz
+    run_s = scenario.duration_s if duration_s is None else duration_s
+    profile = scenario.build_profile(rig.trajectory.ramp_s, run_s)
+    traj = sample(rig, profile, rig.loop.rate_hz)
+    check_trajectory(rig, traj)  # raises before anything moves
+    design = design_for(rig, traj) if cls.needs_design else None
+    ctl = cls(rig, design)
+    board = SilBoard(rig, seed=seed, overrides=scenario.plant_overrides(),
+                     faults=scenario.plant_faults())
+    board.configure()
+    board.activate()
+    channels = ChannelMap(rig)
+    est = VelocityEstimator(rig, dt)
+    n = len(traj.t_s)
+    rec = SimRecord(traj.t_s.copy(), np.empty((n, 6)), np.empty((n, 6)), traj.y_d,
+                    np.empty((n, 6)), traj.pose, np.empty((n, 6)), np.empty((n, 6)),
+                    np.empty(n), np.empty(n))
+    clock = time.perf_counter
+    plant = board.plant
+    for k in range(n):
+        sample_ad = board.read()
+        t0 = clock()
+        y = channels.leg_lengths_m(sample_ad.volts)
+        yd = est.update(y)
+        v = ctl.update(y, yd, traj.y_d[k], traj.yd_d[k], traj.ydd_d[k])
+        rec.compute_s[k] = clock() - t0
+        board.write(v)
+        rec.y_m[k] = y
+        rec.valve_v[k] = v
+        truth = plant.truth
+        rec.y_true[k] = truth.leg_lengths_m
+        rec.pose_true[k] = truth.pose
+        rec.supply_pa[k] = truth.supply_pa
+        board.advance(dt)
+    board.close()
+    guess = np.zeros(6)
+    for k in range(n):
+        res = solve_forward(rig, rec.y_m[k], guess)
+        rec.pose_meas[k] = res.pose if res.converged else np.nan
+        if res.converged:
+            guess = res.pose
+    result = SimResult(name, scenario.name, rec, design)
+    result.summary = summarise(rig, scenario, result, ctl, run_s, plant)
+    return result
+
+
+def _axis_scale(axis: str) -> float:
+    return math.degrees(1.0) if axis in ANGULAR else 1.0
+
+
+def summarise(rig, scenario, result: SimResult, ctl, run_s: float, plant) -> dict:
+    rec = result.record
+    t = rec.t_s
+    out: dict = {"controller": result.controller, "scenario": scenario.name,
+                 "faults": [], "plant_faults": [{"kind": f.kind, "at_s": f.at_s, "leg": f.leg}
+                                                for f in plant.active_faults]}
+    q = np.percentile(rec.compute_s, [50, 99])
+    out["timing"] = {"compute_p50_s": float(q[0]), "compute_p99_s": float(q[1]),
+                     "compute_max_s": float(rec.compute_s.max()),
+                     "period_s": 1.0 / rig.loop.rate_hz}
+    excited = scenario.excited_axes()
+    for axis, freqs in excited.items():
+        a = AXES.index(axis)
+        scale = _axis_scale(axis)
+        m = metrics.axis_tracking(t, rec.pose_cmd[:, a], rec.pose_meas[:, a], freqs,
+                                  settle_s=SETTLE_S, end_s=run_s, scale=scale)
+        mt = metrics.axis_tracking(t, rec.pose_cmd[:, a], rec.pose_true[:, a], freqs,
+                                   settle_s=SETTLE_S, end_s=run_s, scale=scale)
+        out[axis] = {"amplitude_error": m["amplitude_error"], "phase_lag_deg": m["phase_lag_deg"],
+                     "rms_error": m["rms_error"], "peak_error": m["peak_error"],
+                     "frequencies_hz": list(freqs), "unit": "deg" if axis in ANGULAR else "m",
+                     "true_state": {"amplitude_error": mt["amplitude_error"],
+                                    "phase_lag_deg": mt["phase_lag_deg"],
+                                    "rms_error": mt["rms_error"], "peak_error": mt["peak_error"]}}
+    window = (t >= SETTLE_S) & (t <= run_s)
+    leg_err = rec.y_m[window] - rec.y_d[window]
+    out["leg_rms_error_m"] = float(np.sqrt(np.mean(leg_err**2)))
+    out["leg_peak_error_m"] = float(np.abs(leg_err).max())
+    lo, hi = rig.legs.min_length_m, rig.legs.max_length_m
+    out["min_cushion_margin_m"] = float(min((rec.y_true - lo).min(), (hi - rec.y_true).min()))
+    ch = metrics.chattering(t[window], rec.valve_v[window], cutoff_hz=20.0)
+    out["chattering_v_rms_above_20hz"] = float(ch["mean_rms_above"])
+    out["valve_total_variation_v_per_s"] = float(np.mean(ch["total_variation_per_s"]))
+    out["saturated_fraction"] = ctl.saturated_fraction
+    out["nonfinite_cycles"] = ctl.nonfinite_cycles
+    out["peak_leg_speed_m_s"] = float(np.abs(np.diff(rec.y_true, axis=0)).max() * rig.loop.rate_hz)
+    out["min_supply_pa"] = float(rec.supply_pa.min())
+    if result.design is not None:
+        out["design"] = result.design.summary()
+    return out
