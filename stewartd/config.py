@@ -350,7 +350,8 @@ class Controller(_Section):
     eps: Positive = Field(description="boundary layer of law 1 (epsilon)")
     s1_per_s: Positive = Field(description="S1 of law 2 (diagonal, the same on every leg)")
     eps1: Positive = Field(description="boundary layer of law 2 (epsilon_1)")
-    q_lyap: Positive = Field(default=1.0, description="Q of the Lyapunov equation, times I")
+    q_lyap_position: Positive = Field(default=1.0, description="Q of the Lyapunov equation: weight of e")
+    q_lyap_velocity: Positive = Field(default=1.0, description="Q of the Lyapunov equation: weight of e_dot")
     force_scale_n_per_v: Positive | None = Field(
         default=None,
         description="leg force per valve volt; default: supply_pa * piston_area_m2 / da full scale")
@@ -561,8 +562,39 @@ def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
     return rig
 
 
-def load_rig(path: str | Path) -> RigConfig:
-    """Read and validate a rig configuration file.
+def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
+    """Apply ``key.path=VALUE`` overrides (VALUE in TOML syntax: ``2e4``, ``"pd"``, ``[1, 2]``)
+    to a parsed rig document. An override of a key that does not exist is refused, like an
+    unknown key in the file."""
+    problems = []
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            problems.append((key, f"an override is KEY=VALUE, got {item!r}"))
+            continue
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            problems.append((key, f"{raw.strip()!r} is not a TOML value (quote strings)"))
+            continue
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.get(part) if isinstance(node, dict) else None
+            if not isinstance(node, dict):
+                break
+        if not isinstance(node, dict):
+            problems.append((key, "unknown section in override"))
+            continue
+        node[parts[-1]] = value
+    if problems:
+        raise ConfigError(source, problems)
+    return data
+
+
+def load_rig(path: str | Path, overrides: list[str] | None = None) -> RigConfig:
+    """Read and validate a rig configuration file, with optional ``key.path=VALUE`` overrides.
 
     Raises :class:`ConfigError` (a ``ValueError``) naming the file, and for each problem the key
     path and the reason; a TOML syntax error names the line and column.
@@ -576,4 +608,6 @@ def load_rig(path: str | Path) -> RigConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(str(path), [("", f"not valid TOML: {err}")]) from None
+    if overrides:
+        data = apply_overrides(data, overrides, str(path))
     return parse_rig(data, str(path))

@@ -184,7 +184,7 @@ def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
     A[:6, 6:] = np.eye(6)
     B_bar = np.vstack([np.zeros((6, 6)), M1_bar_inv])
     A_bar = A - B_bar @ K
-    Q = ctl.q_lyap * np.eye(12)
+    Q = np.diag([ctl.q_lyap_position] * 6 + [ctl.q_lyap_velocity] * 6)
     P = solve_continuous_lyapunov(A_bar.T, -Q)
     P = 0.5 * (P + P.T)
     PB = P @ B_bar

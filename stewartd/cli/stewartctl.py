@@ -36,11 +36,11 @@ def _config_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load(file: str):
+def _load(file: str, overrides=None):
     from stewartd.config import load_rig
 
     try:
-        return load_rig(file)
+        return load_rig(file, overrides)
     except ConfigError as err:
         print(str(err), file=sys.stderr)
         return None
@@ -49,7 +49,7 @@ def _load(file: str):
 def _design(args: argparse.Namespace) -> int:
     from stewartd.design import compute_design
 
-    rig = _load(args.file)
+    rig = _load(args.file, args.set)
     if rig is None:
         return 1
     if args.scenario:
@@ -94,7 +94,7 @@ def _sim(args: argparse.Namespace) -> int:
     from stewartd.scenario import load_scenario
     from stewartd.sim import run_scenario
 
-    rig = _load(args.config)
+    rig = _load(args.config, args.set)
     if rig is None:
         return 1
     try:
@@ -169,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     design.add_argument("--scenario", help="design over the poses this scenario visits "
                         "(default: the whole reachable workspace)")
     design.add_argument("--json", action="store_true")
+    design.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                        help="override a config value, e.g. controller.kv_n_s_m=2e4")
     design.set_defaults(func=_design)
 
     sim = sub.add_parser("sim", help="run a controller against the SIL plant in lockstep")
@@ -180,6 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
     sim.add_argument("--plot", metavar="OUT.png", help="plot command against response")
+    sim.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                     help="override a config value, e.g. controller.kv_n_s_m=2e4 (repeatable)")
     sim.set_defaults(func=_sim)
     return parser
 
