@@ -14,7 +14,12 @@ Law 1 (eq. 21-23), with ``e_dot`` the leg-velocity error and ``|.|`` the 2-norm:
 
 where ``g_max = max |M1^-1 G1|`` and ``kappa = max |M1^-1 C1(q, J^-1 n) n|`` over unit leg
 velocities n (C1 is linear in the velocity, so ``C1 y_dot`` is quadratic in ``|y_dot|``);
-``v_max`` and ``a_max`` bound ``|y_dot_d|`` and ``|y_ddot_d|``.
+``v_max`` and ``a_max`` bound ``|y_dot_d|`` and ``|y_ddot_d|``. The leg speed itself can never
+exceed what the valves pass: ``|y_dot| <= v_phys = sqrt(6) v_free`` with ``v_free`` the free
+extension speed of one leg (rated flow, areas, supply). The bound ``|e_dot| + v_max`` is capped
+there: a tighter bound that is still valid everywhere, and one that keeps rho from growing
+without limit with a noisy velocity estimate (uncapped, rho's growth with |e_dot| feeds the
+platform's 15 Hz yaw mode into a limit cycle).
 
 Law 2 (eq. 46-47):
 
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -45,7 +51,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class Design:
+class Design:  # noqa: PLR0902 - plain data
     """Everything the robust laws need at run time, computed once."""
 
     M1_bar: np.ndarray  # (6, 6) M1 at neutral, nominal payload
@@ -71,6 +77,7 @@ class Design:
     s1: float
     eps: float
     eps1: float
+    v_phys: float  # bound of |y_dot| from the valves' flow capacity (m/s, all six legs)
 
     @property
     def assumption2(self) -> bool:
@@ -80,9 +87,17 @@ class Design:
     def assumption3(self) -> bool:
         return 0.0 < self.sigma_lo <= self.sigma_hi and math.isfinite(self.sigma_hi)
 
+    @cached_property
+    def M1_bar_norm(self) -> float:
+        return float(np.linalg.norm(self.M1_bar, 2))
+
+    def leg_speed_bound(self, e_dot_norm: float) -> float:
+        """Bound of |y_dot|: |e_dot| + |y_dot_d|, and never more than the valves can pass."""
+        return min(e_dot_norm + self.v_max, self.v_phys)
+
     def rho(self, e_dot_norm: float) -> float:
-        n = float(np.linalg.norm(self.M1_bar, 2))
-        return n * (self.a_max + self.g_max + self.kappa * (e_dot_norm + self.v_max) ** 2)
+        return self.M1_bar_norm * (self.a_max + self.g_max
+                                   + self.kappa * self.leg_speed_bound(e_dot_norm) ** 2)
 
     def rho_bar(self, e_dot_norm: float) -> float:
         if not self.assumption2:
@@ -90,8 +105,9 @@ class Design:
         return self.rho(e_dot_norm) / (1.0 - self.lambda_E)
 
     def rho1(self, e_norm: float, e_dot_norm: float) -> float:
+        e_dot_norm = min(e_dot_norm, self.v_phys + self.v_max)  # |e_dot| <= |y_dot| + |y_dot_d|
         return (self.sigma_hi * (self.a_max + self.s1 * e_dot_norm)
-                + self.kappa1 * (e_dot_norm + self.v_max) * (self.v_max + self.s1 * e_norm)
+                + self.kappa1 * self.leg_speed_bound(e_dot_norm) * (self.v_max + self.s1 * e_norm)
                 + self.g1_max)
 
     def summary(self) -> dict:
@@ -107,6 +123,7 @@ class Design:
             "g1_max_n": self.g1_max, "kappa1_kg_per_m": self.kappa1,
             "eta": self.eta, "R_z": self.R_z, "eta1": self.eta1, "R_z1": self.R_z1,
             "eps": self.eps, "eps1": self.eps1, "s1_per_s": self.s1,
+            "leg_speed_bound_m_s": self.v_phys,
         }
 
 
@@ -192,9 +209,12 @@ def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
     R_z = math.sqrt(ctl.eps / 4 / eta) if eta > 0 else math.inf
     eta1 = min(ctl.s1_per_s * ctl.kp_n_m, ctl.kv_n_s_m)
     R_z1 = math.sqrt(ctl.eps1 / 4 / eta1)
+    h = rig.hydraulics
+    cubes = h.piston_area_m2**3 + h.annulus_area_m2**3
+    v_free = h.valve_flow_coefficient_m3_s_pa05 * math.sqrt(h.piston_area_m2 * h.supply_pa / cubes)
     return Design(M1_bar, M1_bar_inv, K, P, PB, lam, g_max, kappa, g1_max, kappa1, float(v_max),
                   float(a_max), sig_lo, sig_hi, eta, R_z, eta1, R_z1, len(P_region), region,
-                  ctl.s1_per_s, ctl.eps, ctl.eps1)
+                  ctl.s1_per_s, ctl.eps, ctl.eps1, math.sqrt(6) * v_free)
 
 
 def _gravity_many(poses: np.ndarray, body: BodyParameters) -> np.ndarray:

@@ -138,6 +138,13 @@ def summarise(rig, scenario, result: SimResult, ctl, run_s: float, plant) -> dic
                      "compute_max_s": float(rec.compute_s.max()),
                      "period_s": 1.0 / rig.loop.rate_hz}
     excited = scenario.excited_axes()
+    all_freqs = sorted({f for fs in excited.values() for f in fs})
+    try:
+        i0, i1 = metrics.analysis_window(t, all_freqs, settle_s=SETTLE_S, end_s=run_s)
+    except ValueError as err:  # too short for a whole number of periods: no tracking figures
+        out["tracking_note"] = str(err)
+        excited, i0, i1 = {}, int(np.searchsorted(t, SETTLE_S)), int(np.searchsorted(t, run_s, "right"))
+        i0 = min(i0, max(0, i1 - 2))
     for axis, freqs in excited.items():
         a = AXES.index(axis)
         scale = _axis_scale(axis)
@@ -151,7 +158,7 @@ def summarise(rig, scenario, result: SimResult, ctl, run_s: float, plant) -> dic
                      "true_state": {"amplitude_error": mt["amplitude_error"],
                                     "phase_lag_deg": mt["phase_lag_deg"],
                                     "rms_error": mt["rms_error"], "peak_error": mt["peak_error"]}}
-    window = (t >= SETTLE_S) & (t <= run_s)
+    window = slice(i0, i1)  # whole periods of every excited frequency (no FFT leakage)
     leg_err = rec.y_m[window] - rec.y_d[window]
     out["leg_rms_error_m"] = float(np.sqrt(np.mean(leg_err**2)))
     out["leg_peak_error_m"] = float(np.abs(leg_err).max())
@@ -159,6 +166,11 @@ def summarise(rig, scenario, result: SimResult, ctl, run_s: float, plant) -> dic
     out["min_cushion_margin_m"] = float(min((rec.y_true - lo).min(), (hi - rec.y_true).min()))
     ch = metrics.chattering(t[window], rec.valve_v[window], cutoff_hz=20.0)
     out["chattering_v_rms_above_20hz"] = float(ch["mean_rms_above"])
+    # The platform's lowest coupled modes lie near 14-32 Hz: a limit cycle in one of them shows
+    # below 20 Hz. The test signals stop at 0.6 Hz, so valve content above 5 Hz is not tracking:
+    # it is the stability indicator used for tuning.
+    out["valve_v_rms_above_5hz"] = float(metrics.chattering(t[window], rec.valve_v[window],
+                                                            cutoff_hz=5.0)["mean_rms_above"])
     out["valve_total_variation_v_per_s"] = float(np.mean(ch["total_variation_per_s"]))
     out["saturated_fraction"] = ctl.saturated_fraction
     out["nonfinite_cycles"] = ctl.nonfinite_cycles

@@ -1,0 +1,70 @@
+#!/usr/bin/env python3
+"""Cost of one control step per controller: velocity estimate plus controller (trajectory
+sample lookup included, no I/O), over a recorded SIL run's inputs.
+
+Usage: python tools/bench_controllers.py [--config FILE] [--scenario NAME] [--steps N]
+
+Inputs (measured leg lengths and the desired trajectory) come from a PD run of the scenario, so
+every controller sees realistic, quantised signals. Each step is timed alone (perf_counter_ns,
+garbage collector paused); reported p50, p99 and max in microseconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stewartd.config import load_rig  # noqa: E402
+from stewartd.controllers import CONTROLLERS, controller_class  # noqa: E402
+from stewartd.estimator import VelocityEstimator  # noqa: E402
+from stewartd.scenario import load_scenario  # noqa: E402
+from stewartd.sim import design_for, run_scenario  # noqa: E402
+from stewartd.trajectory import sample  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default=str(ROOT / "config/motion-bed.toml"))
+    ap.add_argument("--scenario", default="paper-angular")
+    ap.add_argument("--steps", type=int, default=30000)
+    args = ap.parse_args()
+    rig = load_rig(args.config)
+    sc = load_scenario(args.scenario)
+    traj = sample(rig, sc.build_profile(rig.trajectory.ramp_s), rig.loop.rate_hz)
+    y_m = run_scenario(rig, sc, "pd").record.y_m
+    n = min(args.steps, len(y_m))
+    design = design_for(rig, traj)
+    print(f"{rig.rig.name}, {args.scenario}: {n} steps each")
+    print("| controller | p50 (us) | p99 (us) | max (us) |")
+    print("|---|---:|---:|---:|")
+    clock = time.perf_counter_ns
+    for name in CONTROLLERS:
+        cls = controller_class(name)
+        ctl = cls(rig, design if cls.needs_design else None)
+        est = VelocityEstimator(rig)
+        dt = np.empty(n)
+        gc.collect()
+        gc.disable()
+        try:
+            for k in range(n):
+                t0 = clock()
+                yd = est.update(y_m[k])
+                ctl.update(y_m[k], yd, traj.y_d[k], traj.yd_d[k], traj.ydd_d[k])
+                dt[k] = clock() - t0
+        finally:
+            gc.enable()
+        us = dt / 1e3
+        print(f"| {name} | {np.median(us):.1f} | {np.percentile(us, 99):.1f} | {us.max():.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
