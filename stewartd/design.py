@@ -1,8 +1,8 @@
 """Controller design: the nominal model and the uncertainty bounds of PAPER-NOTES sections 5-7.
 
 The bounds are **sampled**, not proved: over a set of poses (the whole reachable workspace, or
-the poses a given trajectory visits plus a margin) and the corners of the uncertainty set Sigma
-(mass and inertia scales at their ends, the centre of mass at the corners of its box), with the
+the poses a given trajectory visits) and the corners of the uncertainty set Sigma (every
+combination of the mass-scale end, the inertia-scale end and the centre-of-mass box corner), with the
 velocity-dependent parts sampled over random unit leg-velocity directions. Each bound is the
 largest value met, so it holds at every sample and is an estimate of the supremum elsewhere.
 
@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
-from stewartd.bounds import _corner_bodies, m1_bounds
+from stewartd.bounds import m1_bounds
 from stewartd.dynamics import BodyParameters, linkspace, linkspace_inertia_many
 from stewartd.workspace import sample_boundary, sample_reachable
 
@@ -127,6 +127,20 @@ class Design:  # noqa: PLR0902 - plain data
         }
 
 
+def uncertainty_corners(rig: "RigConfig") -> list[BodyParameters]:
+    """Every corner of the uncertainty box: mass end x inertia end x centre-of-mass corner
+    (mass and inertia vary independently, so the mixed corners count: lambda_E is largest at
+    one of them when the centre of mass is fixed)."""
+    import itertools
+
+    nominal = BodyParameters.nominal(rig)
+    u = rig.uncertainty
+    coms = itertools.product(*(sorted(set(r)) for r in (u.com_offset_x_m, u.com_offset_y_m,
+                                                         u.com_offset_z_m)))
+    return [nominal.scaled(m, i, c) for c in coms for m in sorted(set(u.mass_scale))
+            for i in sorted(set(u.inertia_scale))]
+
+
 def nominal_M1(rig: "RigConfig") -> np.ndarray:
     return linkspace_inertia_many(rig, np.zeros((1, 6)), rig.nominal_body)[0]
 
@@ -159,7 +173,7 @@ def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
     M1_bar_inv = np.linalg.inv(M1_bar)
     J = rig.solver.jacobian_many(P_region)
     J_inv = np.linalg.inv(J)
-    bodies = _corner_bodies(rig, True, 2) + _corner_bodies(rig, False, 2)
+    bodies = uncertainty_corners(rig)
     lam, g_max, g1_max = 0.0, 0.0, 0.0
     sig_lo, sig_hi = math.inf, 0.0
     for b in bodies:

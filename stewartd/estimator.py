@@ -24,7 +24,8 @@ if TYPE_CHECKING:
 
 
 class VelocityEstimator:
-    """Per-leg velocity estimate; ``update(y, dt_s)`` once per cycle with the measured lengths."""
+    """Per-leg velocity estimate; ``update(y)`` once per cycle with the measured lengths. The
+    returned array is the estimator's own buffer, overwritten each cycle: copy to keep it."""
 
     def __init__(self, rig: "RigConfig", dt_s: float | None = None):
         cfg = rig.estimator
