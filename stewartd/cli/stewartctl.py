@@ -144,7 +144,8 @@ def format_sim(s: dict) -> str:
     lines.append(f"  legs: rms error {s['leg_rms_error_m'] * 1e3:.3f} mm, peak {s['leg_peak_error_m'] * 1e3:.3f} mm;"
                  f" min cushion margin {s['min_cushion_margin_m'] * 1e3:.1f} mm; peak leg speed "
                  f"{s['peak_leg_speed_m_s']:.3f} m/s")
-    lines.append(f"  valves: chattering {s['chattering_v_rms_above_20hz']:.3f} V rms above 20 Hz, "
+    lines.append(f"  valves: chattering {s['chattering_v_rms_above_20hz']:.3f} V rms above 20 Hz "
+                 f"({s['valve_v_rms_above_5hz']:.3f} above 5 Hz), "
                  f"total variation {s['valve_total_variation_v_per_s']:.1f} V/s, saturated "
                  f"{s['saturated_fraction'] * 100:.1f} % of cycles")
     lines.append(f"  compute: p50 {t['compute_p50_s'] * 1e6:.1f} us, p99 {t['compute_p99_s'] * 1e6:.1f} us, "
