@@ -11,6 +11,10 @@ A scenario file (or a built-in name: ``paper-angular``, ``paper-translational``,
     amplitudes_deg = [1.0, 0.5]
     frequencies_hz = [0.2, 0.6]
     phases_deg = [0.0, 0.0]       # optional
+    [profile.heave]               # or a smoothed step (C2, quintic) on an axis
+    step_m = 0.05                 # step_deg for an angle
+    step_at_s = 5.0
+    step_rise_s = 1.0
     [profile]
     csv = "poses.csv"             # or: playback of a CSV of timed poses (instead of sines)
     [[faults]]
@@ -50,23 +54,44 @@ class _Model(BaseModel):
 
 
 class AxisSines(_Model):
+    """One axis of a profile: a sum of sines, or a smoothed step (``step_m`` / ``step_deg`` at
+    ``step_at_s``, rising over ``step_rise_s``)."""
+
     amplitudes_m: list[Real] | None = None
     amplitudes_deg: list[Real] | None = None
-    frequencies_hz: list[Positive]
+    frequencies_hz: list[Positive] | None = None
     phases_deg: list[Real] | None = None
+    step_m: Real | None = None
+    step_deg: Real | None = None
+    step_at_s: NonNegative = 0.0
+    step_rise_s: Positive = 1.0
+
+    @property
+    def is_step(self) -> bool:
+        return self.step_m is not None or self.step_deg is not None
 
     @model_validator(mode="after")
     def _consistent(self):
-        amps = self.amplitudes_m if self.amplitudes_m is not None else self.amplitudes_deg
         problems = []
-        if (self.amplitudes_m is None) == (self.amplitudes_deg is None):
-            problems.append("amplitudes_m: give exactly one of amplitudes_m and amplitudes_deg")
-        elif len(amps) != len(self.frequencies_hz):
-            problems.append(f"frequencies_hz: {len(self.frequencies_hz)} frequencies for "
-                            f"{len(amps)} amplitudes")
-        if self.phases_deg is not None and len(self.phases_deg) != len(self.frequencies_hz):
-            problems.append(f"phases_deg: {len(self.phases_deg)} phases for "
-                            f"{len(self.frequencies_hz)} frequencies")
+        sines = self.amplitudes_m is not None or self.amplitudes_deg is not None or self.frequencies_hz is not None
+        if self.is_step:
+            if sines:
+                problems.append("step_m: an axis takes either sines or a step, not both")
+            if self.step_m is not None and self.step_deg is not None:
+                problems.append("step_m: give exactly one of step_m and step_deg")
+        else:
+            amps = self.amplitudes_m if self.amplitudes_m is not None else self.amplitudes_deg
+            if (self.amplitudes_m is None) == (self.amplitudes_deg is None):
+                problems.append("amplitudes_m: give exactly one of amplitudes_m and amplitudes_deg")
+            elif self.frequencies_hz is None:
+                problems.append("frequencies_hz: missing key")
+            elif len(amps) != len(self.frequencies_hz):
+                problems.append(f"frequencies_hz: {len(self.frequencies_hz)} frequencies for "
+                                f"{len(amps)} amplitudes")
+            if (self.phases_deg is not None and self.frequencies_hz is not None
+                    and len(self.phases_deg) != len(self.frequencies_hz)):
+                problems.append(f"phases_deg: {len(self.phases_deg)} phases for "
+                                f"{len(self.frequencies_hz)} frequencies")
         if problems:
             raise ValueError("\n".join(problems))
         return self
@@ -91,10 +116,16 @@ class ProfileSpec(_Model):
             raise ValueError("no axis is excited: give [profile.<axis>] sines or profile.csv")
         for a in sines:
             spec = getattr(self, a)
-            if a in _TRANSLATION and spec.amplitudes_deg is not None:
-                raise ValueError(f"{a}: a translation takes amplitudes_m, not amplitudes_deg")
-            if a not in _TRANSLATION and spec.amplitudes_m is not None:
-                raise ValueError(f"{a}: an angle takes amplitudes_deg, not amplitudes_m")
+            if a in _TRANSLATION:
+                if spec.amplitudes_deg is not None:
+                    raise ValueError(f"{a}: a translation takes amplitudes_m, not amplitudes_deg")
+                if spec.step_deg is not None:
+                    raise ValueError(f"{a}: a translation takes step_m, not step_deg")
+            else:
+                if spec.amplitudes_m is not None:
+                    raise ValueError(f"{a}: an angle takes amplitudes_deg, not amplitudes_m")
+                if spec.step_m is not None:
+                    raise ValueError(f"{a}: an angle takes step_deg, not step_m")
         return self
 
 
@@ -136,7 +167,7 @@ class Scenario(_Model):
     def excited_axes(self) -> dict[str, list[float]]:
         """Axis name -> its frequencies (Hz), for the sines; empty for a CSV profile."""
         return {a: list(getattr(self.profile, a).frequencies_hz) for a in AXES
-                if getattr(self.profile, a) is not None}
+                if getattr(self.profile, a) is not None and not getattr(self.profile, a).is_step}
 
     def plant_overrides(self):
         from hal.sil import PlantOverrides
@@ -163,16 +194,21 @@ class Scenario(_Model):
                 path = Path(self.source).parent / path
             base = tr.CsvProfile.from_file(path)
             return tr.Ramped(base, ramp_s) if base.duration_s >= 2 * ramp_s else base
-        axes = {}
+        axes, steps = {}, []
         for a in AXES:
             spec = getattr(self.profile, a)
             if spec is None:
+                continue
+            if spec.is_step:
+                amp = spec.step_m if spec.step_m is not None else np.radians(spec.step_deg)
+                steps.append(tr.StepProfile(a, amp, spec.step_at_s, spec.step_rise_s, total))
                 continue
             amps = (np.array(spec.amplitudes_m) if spec.amplitudes_m is not None
                     else np.radians(spec.amplitudes_deg))
             phases = np.radians(spec.phases_deg) if spec.phases_deg is not None else np.zeros(len(amps))
             axes[a] = (amps, np.array(spec.frequencies_hz), phases)
-        return tr.Ramped(tr.SineProfile(axes, total), ramp_s)
+        parts = ([tr.SineProfile(axes, total)] if axes else []) + steps
+        return tr.Ramped(parts[0] if len(parts) == 1 else tr.SumProfile(parts), ramp_s)
 
 
 def parse_scenario(data: dict, source: str, name: str = "") -> Scenario:

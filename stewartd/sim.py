@@ -134,9 +134,10 @@ def summarise(rig, scenario, result: SimResult, ctl, run_s: float, plant) -> dic
                  "faults": [], "plant_faults": [{"kind": f.kind, "at_s": f.at_s, "leg": f.leg}
                                                 for f in plant.active_faults]}
     q = np.percentile(rec.compute_s, [50, 99])
-    out["timing"] = {"compute_p50_s": float(q[0]), "compute_p99_s": float(q[1]),
+    out["timing"] = {"p50": float(q[0]), "p99": float(q[1]), "max": float(rec.compute_s.max()),
+                     "compute_p50_s": float(q[0]), "compute_p99_s": float(q[1]),
                      "compute_max_s": float(rec.compute_s.max()),
-                     "period_s": 1.0 / rig.loop.rate_hz}
+                     "period_s": 1.0 / rig.loop.rate_hz, "unit": "s"}
     excited = scenario.excited_axes()
     all_freqs = sorted({f for fs in excited.values() for f in fs})
     try:

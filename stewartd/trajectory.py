@@ -687,3 +687,23 @@ def check_trajectory(rig: "RigConfig", traj: LegTrajectory, margin_m: float | No
     kind, what, limit, value, reason = refusals[0]
     raise TrajectoryRefused(t, k, kind, what, limit, value, reason,
                             tuple(r[4] for r in refusals))
+
+
+class SumProfile(Profile):
+    """The sum of several profiles (e.g. sines on some axes, a step on another), over the
+    longest of their durations."""
+
+    def __init__(self, profiles):
+        self.profiles = tuple(profiles)
+        if not self.profiles:
+            raise TrajectoryError("a SumProfile needs at least one profile")
+        self._duration_s = max(p.duration_s for p in self.profiles)
+
+    def _evaluate(self, t):
+        q, qd, qdd = (np.zeros((len(t), 6)) for _ in range(3))
+        for p in self.profiles:
+            a, b, c = p.evaluate(t)
+            q += a
+            qd += b
+            qdd += c
+        return q, qd, qdd

@@ -131,3 +131,18 @@ def test_stewartctl_design_exits_nonzero_when_an_assumption_fails():
     local = run_ctl("design", "config/motion-bed.toml", "--scenario", "paper-angular")
     assert local.returncode == 0, local.stderr
     assert "Assumption 2" in local.stdout and "holds" in local.stdout
+
+
+def test_step_scenario_reaches_the_step_and_parks(motion_bed):
+    # A 30 mm heave step (quintic, 1 s rise) beside a small roll sine: the platform follows the
+    # step to within a few mm and the ramp-out brings it back to neutral.
+    sc = parse_scenario({"duration_s": 11.0, "profile": {
+        "heave": {"step_m": 0.03, "step_at_s": 1.0, "step_rise_s": 1.0},
+        "roll": {"amplitudes_deg": [0.3], "frequencies_hz": [0.2]}}}, "<test>", "step")
+    res = run_scenario(motion_bed, sc, "pd")
+    rec = res.record
+    k = int(9.0 * motion_bed.loop.rate_hz)
+    assert rec.pose_cmd[k, 2] == pytest.approx(0.03, abs=1e-9)
+    assert rec.pose_true[k, 2] == pytest.approx(0.03, abs=0.003)  # a P-like loop: small lag
+    assert abs(rec.pose_true[-1, 2]) < 0.003  # parked by the ramp-out
+    assert "roll" in res.summary and "heave" not in res.summary  # only sines get frequency metrics
