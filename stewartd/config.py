@@ -341,6 +341,24 @@ class Sil(_Section):
         description="gauge floor of a chamber pressure (absolute pressure cannot go below zero)")
 
 
+class SupervisorLimits(_Section):
+    """Thresholds of the safety supervisor (stewartd.supervisor). The deadline streak and the
+    host timeout are generous by default: CI machines are noisy."""
+
+    cushion_margin_m: Positive = Field(description="a moving leg closer than this to a stroke end holds")
+    max_leg_speed_m_s: Positive = Field(description="measured leg speed above this holds")
+    chamber_max_pa: Positive
+    supply_min_pa: Positive = Field(description="while moving; below it the valves cannot steer")
+    frozen_s: Positive = Field(description="an LVDT unchanged this long while its leg moves")
+    max_jump_m: Positive = Field(description="largest one-cycle change an LVDT can show")
+    saturated_s: Positive
+    deadline_streak: PositiveInt
+    divergence_m: Positive
+    divergence_deg: Positive
+    host_timeout_s: Positive = Field(description="engaged without any host command this long: fade")
+    engage_s: Positive = Field(description="time of the smooth rise to neutral and of parking")
+
+
 class Controller(_Section):
     """Controller selection and gains (PAPER-NOTES sections 6-8)."""
 
@@ -409,6 +427,7 @@ class RigConfig(_Section):
     sil: Sil
     estimator: Estimator
     trajectory: Trajectory
+    supervisor: SupervisorLimits
 
     # Derived data: computed once, on first use (the model is frozen, so it cannot go stale).
 

@@ -1,0 +1,354 @@
+"""The control loop's cycle and state machine, independent of the clock.
+
+One cycle (:meth:`ControlLoop.cycle`): read the board -> leg lengths and pressures -> velocity
+estimate -> forward kinematics for monitoring (warm-started) -> setpoint of the state (rate
+limited by the supervisor) -> supervisor checks -> controller -> write the board. The clock
+that calls it lives outside: ``lockstep`` advances the SIL board one period per cycle (tests,
+``stewartctl sim``), ``realtime`` sleeps to absolute deadlines (the daemon).
+
+States::
+
+    OFF --(first good cycles)--> STANDBY --engage--> ENGAGING --(at neutral)--> ENGAGED
+    ENGAGED --park--> PARKING --(settled)--> STANDBY
+    any --fault--> FAULT (latched; hold, park or stop as the fault says)
+    any --estop--> ESTOP (valves null, dump open at once)
+    FAULT / ESTOP --reset (cause gone)--> STANDBY
+
+Transitions happen only by command or by the supervisor; an illegal command raises
+:class:`CommandRefused` with the state and the reason. In OFF, STANDBY, ESTOP and a stopped
+FAULT the valves are at null.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from stewartd.channels import ChannelMap
+from stewartd.errors import StewartdError
+from stewartd.estimator import VelocityEstimator
+from stewartd.kinematics import inverse
+from stewartd.supervisor import Fault, Reaction, Supervisor, check_move, make_fault
+from stewartd.trajectory import LegTrajectory, Profile, check_trajectory, sample, smoothstep
+
+if TYPE_CHECKING:
+    from stewartd.config import RigConfig
+
+
+class State(str, Enum):
+    OFF = "OFF"
+    STANDBY = "STANDBY"
+    ENGAGING = "ENGAGING"
+    ENGAGED = "ENGAGED"
+    PARKING = "PARKING"
+    FAULT = "FAULT"
+    ESTOP = "ESTOP"
+
+
+STATE_CODES = {s: i for i, s in enumerate(State)}
+
+
+class CommandRefused(StewartdError, RuntimeError):
+    """An operator command that does not fit the current state (or the supervisor)."""
+
+    def __init__(self, state: State, reason: str):
+        self.state = state
+        super().__init__(f"refused in state {state.value}: {reason}")
+
+
+class MoveProfile(Profile):
+    """From pose a to pose b with a quintic smoothstep over ``duration_s`` (C2: starts and
+    ends at rest)."""
+
+    def __init__(self, a, b, duration_s: float):
+        self.a = np.asarray(a, dtype=float)
+        self.b = np.asarray(b, dtype=float)
+        self._duration_s = float(duration_s)
+
+    def _evaluate(self, t):
+        s, ds, dds = smoothstep(t / self._duration_s)
+        d = self.b - self.a
+        T = self._duration_s
+        return (self.a + np.outer(s, d), np.outer(ds / T, d), np.outer(dds / T**2, d))
+
+
+def settled_pose(rig: "RigConfig") -> np.ndarray:
+    """The parked pose: level, centred, each leg 5 mm above the supervisor's cushion margin."""
+    target = rig.legs.min_length_m + rig.supervisor.cushion_margin_m + 0.005
+    lo, hi = -rig.neutral_height_m * 0.9, 0.0
+    for _ in range(60):  # bisection on heave: leg length grows with heave
+        mid = 0.5 * (lo + hi)
+        if inverse(rig, [0, 0, mid, 0, 0, 0])[0] < target:
+            lo = mid
+        else:
+            hi = mid
+    return np.array([0.0, 0.0, 0.5 * (lo + hi), 0.0, 0.0, 0.0])
+
+
+@dataclass
+class CycleOutput:
+    volts: np.ndarray
+    dump_open: bool
+
+
+class ControlLoop:
+    """The cycle and the states; ``cycle(t_s, lateness_s, missed_streak)`` once per period."""
+
+    def __init__(self, rig: "RigConfig", board, controller, estimator: VelocityEstimator | None = None,
+                 supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
+                 watch_host: bool = False):
+        self.rig = rig
+        self.board = board
+        self.controller = controller
+        self.dt_s = 1.0 / rig.loop.rate_hz
+        self.estimator = estimator or VelocityEstimator(rig, self.dt_s)
+        self.supervisor = supervisor or Supervisor(rig, self.dt_s)
+        self.channels = ChannelMap(rig)
+        self.state = State.OFF
+        self.fault: Fault | None = None
+        self.settled = settled_pose(rig)
+        self.neutral = np.zeros(6)
+        self._good_needed = good_cycles_to_standby
+        self._good = 0
+        self._traj: LegTrajectory | None = None
+        self._k = 0
+        self._after: State | None = None  # state to enter when the segment ends
+        self._hold_y: np.ndarray | None = None
+        self._y_sp: np.ndarray | None = None  # last setpoint (for rate limiting)
+        self.pose_cmd = self.settled.copy()
+        self.pose_meas = self.settled.copy()
+        self.y_m = np.zeros(6)
+        self.pressures_pa = np.zeros(14)
+        self.volts = np.zeros(6)
+        self.dump_open = False
+        self.cycles = 0
+        self.t_s = 0.0
+        self._zero = np.zeros(6)
+        self._fk_guess = self.settled.copy()
+        self.watch_host = watch_host  # the daemon fades to neutral when the host goes quiet
+        self._parked_in_fault = False
+
+    # -- commands --------------------------------------------------------------------------
+
+    def _segment(self, profile: Profile, after: State, internal: bool = False) -> None:
+        """Follow ``profile`` from the next cycle. Operator motions are checked in full
+        (workspace with margin, axis limits, leg speed and acceleration); the loop's own
+        engage, park and fade segments leave the pose-limit box by design (the settled pose
+        sits low), so they are checked in leg space only, against the cushion margin."""
+        traj = sample(self.rig, profile, self.rig.loop.rate_hz)
+        if internal:
+            m = self.rig.supervisor.cushion_margin_m
+            lo, hi = self.rig.legs.min_length_m + m, self.rig.legs.max_length_m - m
+            if traj.y_d.min() < lo or traj.y_d.max() > hi:
+                raise CommandRefused(self.state, "the segment would bring a leg within the cushion margin")
+            if np.abs(traj.yd_d).max() > self.rig.workspace.max_leg_speed_m_s * 1.001:
+                raise CommandRefused(self.state, "the segment would exceed the leg speed limit")
+        else:
+            check_trajectory(self.rig, traj)
+        self._traj, self._k, self._after = traj, 0, after
+
+    def transfer_time_s(self, a, b) -> float:
+        """Time for a quintic move from pose a to pose b that the hydraulics can follow: no leg
+        faster than the workspace's leg speed limit, and the oil for all six legs within 80 %
+        of the pump's flow at the move's peak (the quintic peaks at 1.875x its mean speed)."""
+        h = self.rig.hydraulics
+        dy = np.abs(inverse(self.rig, b) - inverse(self.rig, a))
+        t_speed = 1.875 * dy.max() / self.rig.workspace.max_leg_speed_m_s
+        t_pump = 1.875 * float(dy.sum()) * h.piston_area_m2 / (0.8 * h.pump_flow_m3_s)
+        return max(self.rig.supervisor.engage_s, t_speed, t_pump)
+
+    def _current_pose_cmd(self) -> np.ndarray:
+        return self.pose_cmd.copy()
+
+    def engage(self) -> None:
+        if self.state is not State.STANDBY:
+            raise CommandRefused(self.state, "engage needs STANDBY")
+        self._y_sp = self.y_m.copy()
+        start = self.pose_meas.copy() if np.all(np.isfinite(self.pose_meas)) else self.settled
+        self._segment(MoveProfile(start, self.neutral, self.transfer_time_s(start, self.neutral)),
+                      State.ENGAGED, internal=True)
+        self.supervisor.reset_timers()
+        self.supervisor.host_seen()
+        self.state = State.ENGAGING
+
+    def park(self) -> None:
+        if self.state not in (State.ENGAGED, State.ENGAGING):
+            raise CommandRefused(self.state, "park needs ENGAGED or ENGAGING")
+        self._start_park()
+
+    def _start_park(self) -> None:
+        a = self._current_pose_cmd()
+        self._segment(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)), State.STANDBY,
+                      internal=True)
+        if self.state is not State.FAULT:
+            self.state = State.PARKING
+
+    def stop(self) -> None:
+        """Controlled stop: cancel the motion and hold the present setpoint."""
+        if self.state not in (State.ENGAGED, State.ENGAGING, State.PARKING):
+            raise CommandRefused(self.state, "nothing is moving")
+        self._traj = None
+        self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
+        if self.state is not State.ENGAGED:
+            self.state = State.ENGAGED if self.state is State.ENGAGING else self.state
+
+    def estop(self) -> None:
+        self._traj = None
+        self.state = State.ESTOP
+        self.dump_open = True
+
+    def reset(self) -> None:
+        if self.state not in (State.FAULT, State.ESTOP):
+            raise CommandRefused(self.state, "reset clears FAULT or ESTOP")
+        if self.fault is not None and self.fault.reaction >= Reaction.STOP and self._cause_present():
+            raise CommandRefused(self.state, f"the cause is still there: {self.fault.message}")
+        self.fault = None
+        self.dump_open = False
+        self._traj = None
+        self._hold_y = None
+        self._parked_in_fault = False
+        self._good = 0
+        self.supervisor.reset_timers()
+        self.state = State.OFF  # back to STANDBY after good cycles
+
+    def move(self, pose, duration_s: float) -> None:
+        if self.state is not State.ENGAGED or self._traj is not None:
+            raise CommandRefused(self.state, "move needs ENGAGED and at rest")
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise CommandRefused(self.state, f"duration must be a positive time, got {duration_s!r}")
+        check_move(self.rig, pose)
+        self._segment(MoveProfile(self._current_pose_cmd(), pose, duration_s), State.ENGAGED)
+        self._hold_y = None
+        self.supervisor.host_seen()
+
+    def run(self, profile: Profile) -> LegTrajectory:
+        """Follow a whole profile (it must start where the platform is commanded: neutral)."""
+        if self.state is not State.ENGAGED or self._traj is not None:
+            raise CommandRefused(self.state, "run needs ENGAGED and at rest")
+        start = profile.evaluate(np.array([0.0]))[0][0]
+        if np.abs(start - self._current_pose_cmd()).max() > 1e-6:
+            raise CommandRefused(self.state, "the profile must start at the commanded pose (neutral)")
+        self._segment(profile, State.ENGAGED)
+        self._hold_y = None
+        self.supervisor.host_seen()
+        return self._traj
+
+    @property
+    def busy(self) -> bool:
+        return self._traj is not None
+
+    # -- the cycle ---------------------------------------------------------------------------
+
+    def _cause_present(self) -> bool:
+        lv = self.board.read().volts[:6]
+        sup = self.supervisor
+        return bool(((lv <= sup.rail_lo_v + sup.rail_tol_v) | (lv >= sup.rail_hi_v - sup.rail_tol_v)).any())
+
+    def _latch(self, fault: Fault) -> None:
+        if self.state is State.ESTOP:
+            return
+        self._parked_in_fault = False
+        if self.fault is None or fault.reaction > self.fault.reaction:
+            self.fault = fault
+        self.state = State.FAULT
+        if fault.reaction == Reaction.ESTOP:
+            self.estop()
+        elif fault.reaction == Reaction.STOP:
+            self._traj = None
+        elif fault.code == "host_timeout":
+            a = self._current_pose_cmd()
+            self._segment_safe(MoveProfile(a, self.neutral, self.transfer_time_s(a, self.neutral)), State.FAULT)
+        elif fault.reaction == Reaction.PARK or fault.reaction == Reaction.HOLD:
+            self._traj = None
+            self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
+            if fault.reaction == Reaction.PARK:
+                a = self._current_pose_cmd()
+                self._segment_safe(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
+                                   State.STANDBY)
+
+    def _segment_safe(self, profile, after):
+        try:
+            self._segment(profile, after, internal=True)
+        except (ValueError, CommandRefused):
+            self._traj = None  # cannot plan a way back: hold where we are
+
+    def cycle(self, lateness_s: float = 0.0, missed_streak: int = 0) -> CycleOutput:
+        sample_ad = self.board.read()
+        self.t_s = sample_ad.time_s
+        v = sample_ad.volts
+        y = self.channels.leg_lengths_m(v)
+        self.y_m[:] = y
+        self.pressures_pa[:] = self.channels.pressures_pa(v)
+        yd = self.estimator.update(y)
+        fk = self.rig.solver.solve_forward(y, self._fk_guess)
+        if fk.converged:
+            self.pose_meas[:] = fk.pose
+            self._fk_guess = fk.pose
+        state = self.state
+        controlling = state in (State.ENGAGING, State.ENGAGED, State.PARKING) or (
+            state is State.FAULT and self.fault is not None and self.fault.reaction < Reaction.STOP)
+        # setpoint of this cycle
+        y_d = yd_d = ydd_d = None
+        if controlling:
+            if self._traj is not None:
+                k = min(self._k, len(self._traj) - 1)
+                y_d, yd_d, ydd_d = self._traj.y_d[k], self._traj.yd_d[k], self._traj.ydd_d[k]
+                self.pose_cmd[:] = self._traj.pose[k]
+                self._k += 1
+                if self._k >= len(self._traj):
+                    self._hold_y = self._traj.y_d[-1].copy()
+                    after = self._after
+                    self._traj = None
+                    if state is State.FAULT:
+                        # a fault's park (or fade) is done: stay latched; parked means null
+                        self._parked_in_fault = after is State.STANDBY or self._parked_in_fault
+                    elif after is not None:
+                        self.state = after
+            else:
+                y_d = self._hold_y if self._hold_y is not None else y
+                yd_d = ydd_d = self._zero
+            if self._y_sp is None:
+                self._y_sp = y.copy()
+            self._y_sp = self.supervisor.limit_setpoint(y_d, self._y_sp)
+        moving = controlling and self.state is not State.STANDBY
+        fault = self.supervisor.check_cycle(
+            self.t_s, v, y, yd, self.pressures_pa, self.pose_meas if fk.converged else None,
+            fk.converged, fk.reason, self.pose_cmd if moving else None,
+            self.controller.saturated_cycles > 0 and bool(np.abs(self.volts).max() >= max(self.rig.io.da_range_v)),
+            missed_streak, moving, watch_host=self.watch_host and self.state is State.ENGAGED,
+            y_cmd=self._y_sp if controlling else None)
+        if fault is not None and self.state not in (State.FAULT, State.ESTOP):
+            self._latch(fault)
+        elif fault is not None and self.fault is not None and fault.reaction > self.fault.reaction:
+            self._latch(fault)
+        # output
+        null = self.state in (State.OFF, State.STANDBY, State.ESTOP) or (
+            self.state is State.FAULT and (self._parked_in_fault or self.fault is None
+                                           or self.fault.reaction >= Reaction.STOP))
+        if controlling and not null:
+            volts = self.controller.update(y, yd, self._y_sp, yd_d, ydd_d)
+            if self.controller.nonfinite_cycles and not np.all(np.isfinite(volts)):
+                self._latch(make_fault("controller_nonfinite", self.t_s))
+                volts = self._zero
+        else:
+            volts = self._zero
+        if self.state is State.OFF:
+            self._good = self._good + 1 if fault is None else 0
+            if self._good >= self._good_needed:
+                self.state = State.STANDBY
+        self.volts[:] = volts
+        self.board.write(self.volts, self.dump_open)
+        self.cycles += 1
+        return CycleOutput(self.volts, self.dump_open)
+
+    def status(self) -> dict:
+        return {"state": self.state.value, "time_s": self.t_s, "pose": self.pose_meas.tolist(),
+                "pose_cmd": self.pose_cmd.tolist(), "leg_lengths_m": self.y_m.tolist(),
+                "pressures_pa": self.pressures_pa.tolist(), "valve_v": self.volts.tolist(),
+                "dump_open": self.dump_open, "busy": self.busy,
+                "faults": [self.fault.as_dict()] if self.fault else [],
+                "fault_history": [f.as_dict() for f in self.supervisor.history[-20:]]}
