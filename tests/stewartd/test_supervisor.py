@@ -1,0 +1,134 @@
+"""Each supervisor check fires on the input that should trip it, and only then."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from stewartd.config import parse_rig
+from stewartd.supervisor import CommandRejected, Reaction, Supervisor, check_move
+
+
+def healthy(rig):
+    """Inputs of a platform at neutral, at rest, with healthy pressures."""
+    y = rig.solver.inverse(np.zeros(6))
+    lo, hi = rig.io.lvdt_range_v
+    volts = np.zeros(20)
+    volts[:6] = lo + (y - rig.legs.min_length_m) / rig.legs.stroke_m * (hi - lo)
+    pressures = np.full(14, 55e5)
+    pressures[12] = 109e5
+    return dict(t_s=1.0, volts=volts, y_m=y, y_dot=np.zeros(6), pressures_pa=pressures,
+                pose_meas=np.zeros(6), fk_ok=True, fk_reason="", pose_cmd=np.zeros(6),
+                saturated=False, missed_streak=0, moving=True, watch_host=False, y_cmd=y.copy())
+
+
+def check(sup, **changes):
+    args = healthy(sup.rig)
+    args.update(changes)
+    return sup.check_cycle(**args)
+
+
+def test_healthy_cycle_has_no_fault(motion_bed):
+    sup = Supervisor(motion_bed)
+    assert check(sup) is None and check(sup) is None
+
+
+@pytest.mark.parametrize("code, change, reaction", [
+    ("sensor_rail", lambda a, r: a["volts"].__setitem__(2, r.io.ad_range_v[0] + 4095 * r.io.ad_step_v), Reaction.STOP),
+    ("leg_speed", lambda a, r: a["y_dot"].__setitem__(4, 0.25), Reaction.HOLD),
+    ("chamber_pressure", lambda a, r: a["pressures_pa"].__setitem__(7, 114e5), Reaction.PARK),
+    ("supply_low", lambda a, r: a["pressures_pa"].__setitem__(12, 50e5), Reaction.STOP),
+    ("angle_limit", lambda a, r: a["pose_meas"].__setitem__(4, math.radians(26)), Reaction.PARK),
+    ("divergence", lambda a, r: a["pose_meas"].__setitem__(2, 0.04), Reaction.PARK),
+], ids=lambda v: v if isinstance(v, str) else "")
+def test_each_measured_check_fires(motion_bed, code, change, reaction):
+    sup = Supervisor(motion_bed)
+    check(sup)
+    args = healthy(motion_bed)
+    change(args, motion_bed)
+    fault = sup.check_cycle(**args)
+    assert fault is not None and fault.code == code and fault.reaction == reaction
+    assert fault.message and fault.values
+    assert sup.history[-1] is fault
+
+
+def test_fk_failure_and_near_cushion(motion_bed):
+    sup = Supervisor(motion_bed)
+    assert check(sup, fk_ok=False, fk_reason="no convergence").code == "fk_failed"
+    sup = Supervisor(motion_bed)
+    y = np.full(6, motion_bed.legs.max_length_m - 0.005)
+    check(sup, y_m=y.copy(), y_cmd=y.copy())
+    f = check(sup, y_m=y.copy(), y_cmd=y.copy())
+    assert f.code == "leg_near_cushion" and f.values["margin_mm"] == pytest.approx(5.0)
+    # at rest (not moving) near a stop is the settled platform, not a fault
+    sup = Supervisor(motion_bed)
+    assert check(sup, y_m=y.copy(), moving=False, y_cmd=None) is None
+
+
+def test_jump_and_frozen_channel(motion_bed):
+    sup = Supervisor(motion_bed)
+    check(sup)
+    y = healthy(motion_bed)["y_m"].copy()
+    y[1] += 0.01  # 10 mm in 1 ms: impossible for a leg
+    assert check(sup, y_m=y, y_cmd=y).code == "sensor_rate"
+    # frozen: the command moves leg 1 steadily, its channel never changes
+    sup = Supervisor(motion_bed)
+    base = healthy(motion_bed)["y_m"]
+    fault = None
+    for k in range(1000):
+        cmd = base.copy()
+        cmd += 0.002 * k * 1e-3 * 1e3 / 1e3  # 2 mm/s on every leg
+        y = base.copy()
+        y[1:] = cmd[1:]  # legs 2-6 follow, leg 1 is stuck
+        fault = check(sup, y_m=y, y_cmd=cmd, t_s=k * 1e-3) or fault
+        if fault:
+            break
+    assert fault is not None and fault.code == "sensor_frozen" and fault.values["leg"] == 1
+
+
+def test_saturation_and_deadline_streak_fire_at_their_limits(motion_bed):
+    data = motion_bed.model_dump()
+    data["supervisor"]["deadline_streak"] = 3  # the dedicated test that proves the fault fires
+    rig = parse_rig(data, "strict")
+    sup = Supervisor(rig)
+    assert check(sup, missed_streak=3) is None
+    assert check(sup, missed_streak=4).code == "deadline_streak"
+    sup = Supervisor(rig)
+    n = int(rig.supervisor.saturated_s * rig.loop.rate_hz)
+    assert all(check(sup, saturated=True) is None for _ in range(n - 1))
+    # the n-th or (n+1)-th cycle crosses 0.5 s depending on the float sum of 1 ms steps
+    late = [check(sup, saturated=True) for _ in range(2)]
+    assert any(f is not None and f.code == "saturated" for f in late)
+
+
+def test_host_timeout_fades(motion_bed):
+    sup = Supervisor(motion_bed)
+    n = int(motion_bed.supervisor.host_timeout_s * motion_bed.loop.rate_hz)
+    faults = [check(sup, watch_host=True) for _ in range(n + 1)]
+    assert faults[-1].code == "host_timeout" and all(f is None for f in faults[:-2])
+    sup.host_seen()
+    assert check(sup, watch_host=True) is None
+
+
+def test_most_severe_fault_wins(motion_bed):
+    sup = Supervisor(motion_bed)
+    check(sup)
+    args = healthy(motion_bed)
+    args["y_dot"][0] = 0.3  # hold
+    args["pressures_pa"][12] = 10e5  # stop
+    assert sup.check_cycle(**args).reaction == Reaction.STOP
+
+
+def test_setpoint_rate_limit_and_move_check(motion_bed):
+    sup = Supervisor(motion_bed)
+    prev = np.full(6, 1.5)
+    out = sup.limit_setpoint(prev + np.array([0.1, -0.1, 0, 0, 1e-5, 0]), prev)
+    step = motion_bed.supervisor.max_leg_speed_m_s / motion_bed.loop.rate_hz
+    np.testing.assert_allclose(out - prev, [step, -step, 0, 0, 1e-5, 0])
+    with pytest.raises(CommandRejected, match="leg"):
+        check_move(motion_bed, [0, 0, 0.45, 0, 0, 0])
+    with pytest.raises(CommandRejected, match="finite"):
+        check_move(motion_bed, [0, 0, float("nan"), 0, 0, 0])
+    check_move(motion_bed, [0, 0, 0.1, 0, 0, 0.1])
