@@ -1,14 +1,15 @@
-"""The SIL scenario runner: a controller against ``hal.sil`` in lockstep, measured the way
-ACCEPTANCE.md says.
+"""The SIL scenario runner: a controller against ``hal.sil`` in lockstep, through the same
+control loop the daemon runs (``stewartd.loop.ControlLoop``, supervisor included), measured the
+way ACCEPTANCE.md says.
 
-One cycle (period ``1 / loop.rate_hz``): read the board (AD volts at t_k) -> leg lengths ->
-velocity estimate -> controller with the trajectory sample k -> write the valves -> advance the
-plant one period. The command computed from the sample at t_k drives the valves over
-[t_k, t_k+1], as on a real rig with a one-period computation.
+Each cycle (period ``1 / loop.rate_hz``) is the loop's: read the board (AD volts at t_k), leg
+lengths, velocity estimate, FK for monitoring, setpoint, supervisor, controller, write; then the
+lockstep clock advances the plant one period, so the command computed from the sample at t_k
+drives the valves over [t_k, t_k+1], as on a real rig with a one-period computation.
 
-The measured pose is forward kinematics of the measured (quantised) leg lengths, warm-started
-from the previous cycle's pose; the true pose comes from the plant (``truth``, test-only data)
-and is reported beside it.
+The measured pose is forward kinematics of the measured (quantised) leg lengths, warm-started;
+the true pose comes from the plant (``truth``, test-only data) and is reported beside it.
+``compute_s`` is the whole cycle from read to write (the SIL board's read and write included).
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from stewartd import metrics
-from stewartd.channels import ChannelMap
 from stewartd.controllers import controller_class
 from stewartd.design import Design, compute_design
 from stewartd.estimator import VelocityEstimator
-from stewartd.kinematics import solve_forward
+from stewartd.loop import ControlLoop, State
 from stewartd.scenario import Scenario, check_rig
+from stewartd.supervisor import Supervisor
 from stewartd.trajectory import LegTrajectory, check_trajectory, sample
 from stewartd.workspace import AXES
 
@@ -70,8 +71,20 @@ def design_for(rig: "RigConfig", traj: LegTrajectory) -> Design:
     return compute_design(rig, poses=traj.pose, v_max=v_max, a_max=a_max, samples=400)
 
 
+class _Unsupervised(Supervisor):
+    """For studies of unstable settings only (``supervised=False``): setpoints are still rate
+    limited, but no fault is ever raised, so a limit cycle can be measured to the end."""
+
+    def check_cycle(self, *args, **kwargs):
+        return None
+
+
 def run_scenario(rig: "RigConfig", scenario: Scenario, controller: str | None = None,
-                 seed: int = 0, duration_s: float | None = None) -> SimResult:
+                 seed: int = 0, duration_s: float | None = None, supervised: bool = True) -> SimResult:
+    """The scenario through the control loop (``stewartd.loop.ControlLoop``, supervisor
+    included) in lockstep: the plant starts hovering at neutral, the loop comes up to STANDBY,
+    engages (at neutral already: a short settle), then runs the profile. The record's time is
+    measured from the start of the profile."""
     from hal.sil.board import SilBoard
 
     check_rig(scenario, rig)
@@ -85,41 +98,51 @@ def run_scenario(rig: "RigConfig", scenario: Scenario, controller: str | None = 
     design = design_for(rig, traj) if cls.needs_design else None
     ctl = cls(rig, design)
     board = SilBoard(rig, seed=seed, overrides=scenario.plant_overrides(),
-                     faults=scenario.plant_faults())
+                     faults=scenario.plant_faults(), initial_pose=np.zeros(6))
     board.configure()
     board.activate()
-    channels = ChannelMap(rig)
-    est = VelocityEstimator(rig, dt)
+    sup = Supervisor(rig, dt) if supervised else _Unsupervised(rig, dt)
+    loop = ControlLoop(rig, board, ctl, VelocityEstimator(rig, dt), sup)
+    plant = board.plant
+
+    def step():
+        loop.cycle()
+        board.advance(dt)
+
+    while loop.state is State.OFF:
+        step()
+    loop.engage()
+    while loop.state is State.ENGAGING:
+        step()
+    t0 = loop.t_s
+    if loop.state is State.ENGAGED:
+        loop.run(profile)  # else the supervisor stopped the engage: record what happens
     n = len(traj.t_s)
-    rec = SimRecord(traj.t_s.copy(), np.empty((n, 6)), np.empty((n, 6)), traj.y_d,
-                    np.empty((n, 6)), traj.pose, np.empty((n, 6)), np.empty((n, 6)),
+    rec = SimRecord(traj.t_s.copy(), np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6)),
+                    np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6)),
                     np.empty(n), np.empty(n))
     clock = time.perf_counter
-    plant = board.plant
     for k in range(n):
-        sample_ad = board.read()
-        t0 = clock()
-        y = channels.leg_lengths_m(sample_ad.volts)
-        yd = est.update(y)
-        v = ctl.update(y, yd, traj.y_d[k], traj.yd_d[k], traj.ydd_d[k])
-        rec.compute_s[k] = clock() - t0
-        board.write(v)
-        rec.y_m[k] = y
-        rec.valve_v[k] = v
+        c0 = clock()
+        loop.cycle()
+        rec.compute_s[k] = clock() - c0
+        rec.y_m[k] = loop.y_m
+        rec.y_d[k] = loop._y_sp if loop._y_sp is not None else loop.y_m
+        rec.valve_v[k] = loop.volts
+        rec.pose_cmd[k] = loop.pose_cmd
+        rec.pose_meas[k] = loop.pose_meas
         truth = plant.truth
         rec.y_true[k] = truth.leg_lengths_m
         rec.pose_true[k] = truth.pose
         rec.supply_pa[k] = truth.supply_pa
         board.advance(dt)
+    rec.t_s[:] = traj.t_s[:n]
     board.close()
-    guess = np.zeros(6)
-    for k in range(n):
-        res = solve_forward(rig, rec.y_m[k], guess)
-        rec.pose_meas[k] = res.pose if res.converged else np.nan
-        if res.converged:
-            guess = res.pose
     result = SimResult(name, scenario.name, rec, design)
     result.summary = summarise(rig, scenario, result, ctl, run_s, plant)
+    result.summary["faults"] = [f.as_dict() for f in loop.supervisor.history]
+    result.summary["final_state"] = loop.state.value
+    result.summary["profile_start_s"] = t0
     return result
 
 

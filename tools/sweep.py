@@ -34,7 +34,8 @@ def _one(job):
 
     config, overrides, scenario, controller, duration = job
     rig = load_rig(config, overrides)
-    s = run_scenario(rig, load_scenario(scenario), controller, duration_s=duration).summary
+    s = run_scenario(rig, load_scenario(scenario), controller, duration_s=duration,
+                     supervised=False).summary
     axes = [a for a in ("surge", "sway", "heave", "roll", "pitch", "yaw") if a in s]
     amp = np.mean([s[a]["amplitude_error"] for a in axes], axis=0).tolist()
     lag = np.mean([s[a]["phase_lag_deg"] for a in axes], axis=0).tolist()

@@ -99,7 +99,8 @@ def _sim(args: argparse.Namespace) -> int:
         return 1
     try:
         sc = load_scenario(args.scenario)
-        result = run_scenario(rig, sc, args.controller, seed=args.seed, duration_s=args.duration)
+        result = run_scenario(rig, sc, args.controller, seed=args.seed, duration_s=args.duration,
+                              supervised=not args.unsupervised)
     except ValueError as err:  # scenario, trajectory refusal, design: nothing moved
         print(f"stewartctl sim: {err}", file=sys.stderr)
         return 1
@@ -150,6 +151,10 @@ def format_sim(s: dict) -> str:
                  f"{s['saturated_fraction'] * 100:.1f} % of cycles")
     lines.append(f"  compute: p50 {t['compute_p50_s'] * 1e6:.1f} us, p99 {t['compute_p99_s'] * 1e6:.1f} us, "
                  f"max {t['compute_max_s'] * 1e6:.1f} us a cycle; supply min {s['min_supply_pa'] / 1e5:.1f} bar")
+    if s.get("faults"):
+        lines.append("  supervisor faults: " + "; ".join(f"{f['code']} at {f['time_s']:.2f} s ({f['reaction']}): "
+                                                         f"{f['message']}" for f in s["faults"][:3])
+                     + f"; final state {s.get('final_state')}")
     if s.get("plant_faults"):
         lines.append("  plant faults injected: " + ", ".join(f"{f['kind']} at {f['at_s']:g} s" for f in s["plant_faults"]))
     return "\n".join(lines)
@@ -185,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--plot", metavar="OUT.png", help="plot command against response")
     sim.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                      help="override a config value, e.g. controller.kv_n_s_m=2e4 (repeatable)")
+    sim.add_argument("--unsupervised", action="store_true",
+                     help="studies only: no supervisor faults, so an unstable setting runs to the end")
     sim.set_defaults(func=_sim)
     return parser
 

@@ -60,9 +60,14 @@ def test_the_paper_gains_limit_cycle(motion_bed):
     data = motion_bed.model_dump()
     data["controller"]["kv_n_s_m"] = 2e5
     rig = parse_rig(data, "paper-gains")
-    s = run_scenario(rig, load_scenario("paper-angular"), "pd", duration_s=10.0).summary
+    s = run_scenario(rig, load_scenario("paper-angular"), "pd", duration_s=10.0,
+                     supervised=False).summary
     assert s["chattering_v_rms_above_20hz"] > 0.5
     assert s["saturated_fraction"] > 0.1
+    # with the supervisor on, the limit cycle is a fault and the valves go to null
+    s = run_scenario(rig, load_scenario("paper-angular"), "pd", duration_s=10.0).summary
+    assert s["faults"] and s["final_state"] == "FAULT"
+    assert s["faults"][0]["code"] in ("saturated", "leg_speed", "sensor_rate")
 
 
 def test_refused_profile_moves_nothing(motion_bed):
@@ -79,8 +84,8 @@ def test_scenario_for_another_rig_is_refused(prototype):
 
 
 def test_lvdt_break_shows_in_the_run(motion_bed):
-    # Without the supervisor (daemon issue) the controller acts on the railed channel: the run
-    # must still finish with finite outputs, and the fault is reported as injected.
+    # The supervisor sees the railed channel, latches sensor_rail and stops with the valves at
+    # null; the fault is reported as injected and as raised.
     sc = parse_scenario({"duration_s": 6.0, "profile": {"roll": {"amplitudes_deg": [0.5],
                                                                 "frequencies_hz": [0.2]}},
                          "faults": [{"at_s": 5.5, "kind": "lvdt_break", "leg": 3}]}, "<test>", "break")
@@ -89,6 +94,9 @@ def test_lvdt_break_shows_in_the_run(motion_bed):
     assert np.all(np.isfinite(res.record.valve_v))
     k = int(5.6 * motion_bed.loop.rate_hz)
     assert res.record.y_m[k, 2] == pytest.approx(motion_bed.legs.max_length_m, abs=1e-3)
+    assert res.summary["faults"][0]["code"] == "sensor_rail"
+    assert res.summary["final_state"] == "FAULT"
+    assert np.all(res.record.valve_v[k:] == 0.0)
 
 
 def run_ctl(*args, timeout=120):
