@@ -50,7 +50,7 @@ class Reaction(IntEnum):
 FAULT_CODES: dict[str, tuple[Reaction, str]] = {
     "leg_near_cushion": (Reaction.HOLD, "leg {leg} is {margin_mm:.1f} mm from its cushion (limit {limit_mm:.1f} mm)"),
     "angle_limit": (Reaction.PARK, "{axis} is {value_deg:.2f} deg, beyond its limit {limit_deg:.2f} deg"),
-    "leg_speed": (Reaction.HOLD, "leg {leg} moves at {speed:.3f} m/s, above the limit {limit:.3f} m/s"),
+    "leg_speed": (Reaction.STOP, "leg {leg} moves at {speed:.3f} m/s, above the limit {limit:.3f} m/s"),
     "chamber_pressure": (Reaction.PARK, "chamber {chamber} at {bar:.1f} bar, above the limit {limit_bar:.1f} bar"),
     "supply_low": (Reaction.STOP, "supply pressure {bar:.1f} bar, below the minimum {limit_bar:.1f} bar"),
     "sensor_rail": (Reaction.STOP, "LVDT of leg {leg} reads {volts:.3f} V, at the AD rail (wire break?)"),
@@ -125,6 +125,8 @@ def check_move(rig: "RigConfig", pose) -> None:
 class Supervisor:
     """Per-cycle checks. Holds only the state the checks need (last lengths, timers)."""
 
+    HISTORY_LEN = 200
+
     def __init__(self, rig: "RigConfig", dt_s: float | None = None):
         self.rig = rig
         self.limits = Limits.from_rig(rig)
@@ -146,6 +148,7 @@ class Supervisor:
         self._y_cmd_at_change = np.zeros(6)
         self._was_moving = False
         self.history: list[Fault] = []
+        self._last_code: str | None = None
 
     def host_seen(self) -> None:
         self._since_host_s = 0.0
@@ -255,6 +258,9 @@ class Supervisor:
             self._since_host_s += self.dt_s
             if self._since_host_s > lim.host_timeout_s:
                 consider(make_fault("host_timeout", t_s, seconds=self._since_host_s))
-        if worst is not None:
+        # the history keeps each episode once, not every cycle it persists (bounded memory)
+        if worst is not None and worst.code != self._last_code:
             self.history.append(worst)
+            del self.history[:-self.HISTORY_LEN]
+        self._last_code = worst.code if worst is not None else None
         return worst

@@ -37,7 +37,7 @@ def test_healthy_cycle_has_no_fault(motion_bed):
 
 @pytest.mark.parametrize("code, change, reaction", [
     ("sensor_rail", lambda a, r: a["volts"].__setitem__(2, r.io.ad_range_v[0] + 4095 * r.io.ad_step_v), Reaction.STOP),
-    ("leg_speed", lambda a, r: a["y_dot"].__setitem__(4, 0.25), Reaction.HOLD),
+    ("leg_speed", lambda a, r: a["y_dot"].__setitem__(4, 0.25), Reaction.STOP),
     ("chamber_pressure", lambda a, r: a["pressures_pa"].__setitem__(7, 114e5), Reaction.PARK),
     ("supply_low", lambda a, r: a["pressures_pa"].__setitem__(12, 50e5), Reaction.STOP),
     ("angle_limit", lambda a, r: a["pose_meas"].__setitem__(4, math.radians(26)), Reaction.PARK),
@@ -112,13 +112,16 @@ def test_host_timeout_fades(motion_bed):
     assert check(sup, watch_host=True) is None
 
 
-def test_most_severe_fault_wins(motion_bed):
+def test_most_severe_fault_wins_and_history_keeps_episodes(motion_bed):
     sup = Supervisor(motion_bed)
     check(sup)
     args = healthy(motion_bed)
-    args["y_dot"][0] = 0.3  # hold
-    args["pressures_pa"][12] = 10e5  # stop
+    args["pose_meas"][2] = 0.04  # divergence: park
+    args["pressures_pa"][12] = 10e5  # supply low: stop
     assert sup.check_cycle(**args).reaction == Reaction.STOP
+    for _ in range(100):  # the same fault persisting is one episode in the history
+        sup.check_cycle(**healthy(motion_bed) | {"pressures_pa": args["pressures_pa"]})
+    assert len(sup.history) <= 2
 
 
 def test_setpoint_rate_limit_and_move_check(motion_bed):
