@@ -1,8 +1,8 @@
 """stewartd: the control daemon.
 
-This release validates a rig and prints its summary (``--check``); the control loop, the safety
-supervisor and the command socket arrive with the daemon issue. Without ``--check`` it says so
-and exits with status 2 rather than pretend to run.
+``stewartd --config FILE [--backend sil] [--socket PATH] [--clock realtime|lockstep]`` runs the
+control loop against the HAL backend and serves ``stewartctl`` on the Unix socket;
+``--check`` only validates the rig and prints its summary.
 """
 
 from __future__ import annotations
@@ -12,29 +12,90 @@ import sys
 
 from stewartd.errors import ConfigError
 
+DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
+
+
+def _configure_logging() -> None:
+    import structlog
+
+    renderer = (structlog.dev.ConsoleRenderer() if sys.stderr.isatty()
+                else structlog.processors.JSONRenderer())
+    structlog.configure(processors=[structlog.processors.add_log_level,
+                                    structlog.processors.TimeStamper(fmt="iso"), renderer],
+                        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr))
+
+
+def build(rig, backend: str, seed: int = 0):
+    """Board, controller and loop for ``rig`` (the daemon and the tests share this)."""
+    import numpy as np
+
+    from hal.registry import open_board
+    from stewartd.controllers import controller_class
+    from stewartd.design import compute_design
+    from stewartd.loop import ControlLoop, settled_pose
+    from stewartd.workspace import sample_reachable
+
+    options = {"seed": seed, "initial_pose": settled_pose(rig)} if backend == "sil" else {}
+    board = open_board(backend, rig, **options)
+    board.activate()
+    cls = controller_class(rig.controller.name)
+    design = None
+    if cls.needs_design:
+        # The daemon's design: the inner 20 % of the pose limits (where Assumption 2 holds on
+        # the reference rigs; over the whole workspace it does not), with the leg speed and
+        # acceleration bounds of its own engage move. Profiles run later are checked against
+        # the workspace limits; a per-profile design on `run` is the next step.
+        from stewartd.loop import MoveProfile
+        from stewartd.trajectory import sample
+
+        probe = ControlLoop(rig, board, controller_class("pd")(rig))
+        start = settled_pose(rig)
+        traj = sample(rig, MoveProfile(start, np.zeros(6), probe.transfer_time_s(start, np.zeros(6))),
+                      rig.loop.rate_hz)
+        v_max = float(np.linalg.norm(traj.yd_d, axis=1).max())
+        a_max = float(np.linalg.norm(traj.ydd_d, axis=1).max())
+        poses = np.concatenate([np.zeros((1, 6)), 0.2 * sample_reachable(rig, 300, seed=0)])
+        design = compute_design(rig, poses=poses, v_max=v_max, a_max=a_max, samples=300,
+                                velocity_samples=200)
+    return ControlLoop(rig, board, cls(rig, design))
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="stewartd", description="Stewart-platform control daemon")
     parser.add_argument("--config", required=True, help="rig configuration (TOML)")
     parser.add_argument("--backend", default="sil", help="HAL backend (default: sil)")
+    parser.add_argument("--socket", default=DEFAULT_SOCKET, help=f"command socket (default {DEFAULT_SOCKET})")
+    parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    parser.add_argument("--seed", type=int, default=0, help="SIL plant seed")
     parser.add_argument("--check", action="store_true",
                         help="validate the configuration, print the rig summary and exit")
     args = parser.parse_args(argv)
 
     from stewartd.config import load_rig
-    from stewartd.summary import format_summary, rig_summary
 
     try:
         rig = load_rig(args.config)
     except ConfigError as err:
         print(str(err), file=sys.stderr)
         return 1
-    print(format_summary(rig_summary(rig), args.config))
     if args.check:
+        from stewartd.summary import format_summary, rig_summary
+
+        print(format_summary(rig_summary(rig), args.config))
         return 0
-    print("stewartd: the control loop is not part of this release yet; only --check runs",
-          file=sys.stderr)
-    return 2
+    if args.clock == "lockstep" and args.backend != "sil":
+        print("stewartd: --clock lockstep drives the simulated rig only (--backend sil)", file=sys.stderr)
+        return 2
+    _configure_logging()
+    from stewartd.daemon import Daemon
+
+    try:
+        loop = build(rig, args.backend, args.seed)
+        daemon = Daemon(rig, loop, args.socket, clock=args.clock)
+    except (OSError, ValueError) as err:
+        print(f"stewartd: cannot start: {err}", file=sys.stderr)
+        return 1
+    return daemon.run()
 
 
 if __name__ == "__main__":

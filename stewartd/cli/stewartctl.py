@@ -1,7 +1,9 @@
 """stewartctl: the operator's command-line tool.
 
-This release has ``config check``, ``design`` and ``sim``; the daemon commands (status,
-engage, ...) arrive with the daemon.
+Offline: ``config check``, ``design``, ``sim``. Against a running daemon (``--socket PATH``,
+default /run/stewartd/stewartd.sock): ``status``, ``engage``, ``park``, ``stop``, ``estop``,
+``reset``, ``move``, ``faults``. Exit status 1 on any failure, with a message saying whether
+the daemon is not running, refused (and why), or the user lacks permission.
 """
 
 from __future__ import annotations
@@ -160,9 +162,109 @@ def format_sim(s: dict) -> str:
     return "\n".join(lines)
 
 
+DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
+
+
+def _daemon(args: argparse.Namespace, cmd: str, cmd_args: dict | None = None):
+    from stewartd.protocol import (DaemonNotRunning, DaemonPermissionDenied, DaemonRefused,
+                                   DaemonTimeout, call)
+
+    try:
+        return call(args.socket, cmd, cmd_args, timeout_s=args.timeout)
+    except DaemonNotRunning as err:
+        print(f"stewartctl: {err}", file=sys.stderr)
+    except DaemonPermissionDenied as err:
+        print(f"stewartctl: permission denied: {err} (is your user in the daemon's group?)",
+              file=sys.stderr)
+    except DaemonRefused as err:
+        print(f"stewartctl: {cmd} refused: {err}", file=sys.stderr)
+    except DaemonTimeout as err:
+        print(f"stewartctl: no answer from the daemon: {err}", file=sys.stderr)
+    except OSError as err:
+        print(f"stewartctl: cannot talk to the daemon at {args.socket}: {err}", file=sys.stderr)
+    return None
+
+
+def _status(args: argparse.Namespace) -> int:
+    import math
+
+    st = _daemon(args, "status")
+    if st is None:
+        return 1
+    if args.json:
+        print(json.dumps(st, indent=2))
+        return 0
+    p = st["pose"]
+    lp = st["loop"]
+    print(f"state   {st['state']}" + ("  (moving)" if st.get("busy") else ""))
+    print(f"pose    surge {p[0] * 1e3:+.1f} sway {p[1] * 1e3:+.1f} heave {p[2] * 1e3:+.1f} mm, "
+          f"roll {math.degrees(p[3]):+.2f} pitch {math.degrees(p[4]):+.2f} yaw {math.degrees(p[5]):+.2f} deg")
+    print("legs    " + " ".join(f"{y:.4f}" for y in st["leg_lengths_m"]) + " m")
+    pr = st["pressures_pa"]
+    print(f"supply  {pr[12] / 1e5:.1f} bar; chambers A/B " + " ".join(
+        f"{pr[2 * i] / 1e5:.0f}/{pr[2 * i + 1] / 1e5:.0f}" for i in range(6)) + " bar")
+    print(f"loop    {lp['cycles']} cycles, missed {lp['missed_deadlines']}, compute p99 "
+          f"{lp['compute_p99_s'] * 1e6:.0f} us, lateness p99 {lp['lateness_p99_s'] * 1e6:.0f} us")
+    for f in st["faults"]:
+        print(f"FAULT   {f['code']} ({f['reaction']}): {f['message']}")
+    return 0
+
+
+def _simple(cmd: str):
+    def run(args: argparse.Namespace) -> int:
+        r = _daemon(args, cmd)
+        if r is None:
+            return 1
+        print(f"{cmd}: state {r['state']}")
+        return 0
+    return run
+
+
+def _move(args: argparse.Namespace) -> int:
+    r = _daemon(args, "move", {"pose": [args.surge_m, args.sway_m, args.heave_m, args.roll_deg,
+                                        args.pitch_deg, args.yaw_deg], "duration_s": args.duration})
+    if r is None:
+        return 1
+    print(f"move: state {r['state']}")
+    return 0
+
+
+def _faults(args: argparse.Namespace) -> int:
+    r = _daemon(args, "faults")
+    if r is None:
+        return 1
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return 0
+    if not r["faults"]:
+        print("no faults")
+    for f in r["faults"]:
+        print(f"{f['time_s']:10.3f} s  {f['code']:18s} {f['reaction']:6s} {f['message']}")
+    if r["latched"]:
+        print(f"latched: {r['latched']['code']}: {r['latched']['message']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stewartctl", description=__doc__.splitlines()[0])
+    parser.add_argument("--socket", default=DEFAULT_SOCKET, help=f"daemon socket (default {DEFAULT_SOCKET})")
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    status = sub.add_parser("status", help="state, pose, legs, pressures, faults, loop statistics")
+    status.add_argument("--json", action="store_true")
+    status.set_defaults(func=_status)
+    for name, text in (("engage", "rise smoothly to neutral"), ("park", "return smoothly to the settled pose"),
+                       ("stop", "stop the motion and hold"), ("estop", "valves to null, dump valve open"),
+                       ("reset", "clear a latched fault whose cause is gone")):
+        sub.add_parser(name, help=text).set_defaults(func=_simple(name))
+    move = sub.add_parser("move", help="move to a pose (m and deg) over a duration")
+    for axis in ("surge_m", "sway_m", "heave_m", "roll_deg", "pitch_deg", "yaw_deg"):
+        move.add_argument(axis, type=float)
+    move.add_argument("--duration", type=float, required=True, help="seconds")
+    move.set_defaults(func=_move)
+    faults = sub.add_parser("faults", help="fault history")
+    faults.add_argument("--json", action="store_true")
+    faults.set_defaults(func=_faults)
     config = sub.add_parser("config", help="rig configuration files")
     config_sub = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     check = config_sub.add_parser("check", help="validate a rig file and print its summary")

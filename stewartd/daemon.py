@@ -1,0 +1,280 @@
+"""The daemon: the control loop on a clock, the command socket served in the loop's slack.
+
+Clocks:
+
+* ``realtime``: one thread. Each cycle wakes at an absolute deadline (``clock_nanosleep`` with
+  ``TIMER_ABSTIME`` on CLOCK_MONOTONIC through libc), runs :meth:`ControlLoop.cycle`, then
+  serves the socket with what is left of the period (bounded: ``CommandServer.poll(budget)``),
+  then sleeps to the next deadline. Overruns skip the missed cycles and keep the phase; they
+  are counted, and the supervisor faults a streak. SCHED_FIFO, ``mlockall`` and CPU affinity
+  are tried and what was granted is logged. The garbage collector is frozen and disabled in
+  the loop (everything the cycle needs is allocated before it starts).
+* ``lockstep``: the SIL board advances one period per cycle, as fast as the machine runs:
+  for tests and rehearsals, with the same cycle and the same socket.
+
+One thread means no GIL hand-off delays the loop (a second CPU-bound thread would cost up to
+the interpreter's 5 ms switch interval); the price is that a request is handled between
+cycles, with a per-cycle budget.
+
+systemd: READY=1 after the first good cycles (STANDBY reached), WATCHDOG=1 from the loop every
+half watchdog period, STOPPING=1 on SIGTERM, which parks the platform before exit.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import math
+import os
+import signal
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import structlog
+
+from stewartd.loop import CommandRefused as LoopRefused
+from stewartd.loop import ControlLoop, State
+from stewartd.protocol import CommandRefused, CommandServer
+from stewartd.supervisor import CommandRejected
+
+log = structlog.get_logger("stewartd")
+
+CLOCK_MONOTONIC = 1
+TIMER_ABSTIME = 1
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
+def sleep_until_ns(deadline_ns: int) -> None:
+    """Absolute sleep on CLOCK_MONOTONIC (restarted after a signal)."""
+    ts = _Timespec(deadline_ns // 1_000_000_000, deadline_ns % 1_000_000_000)
+    while _libc.clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ctypes.byref(ts), None) == 4:  # EINTR
+        pass
+
+
+def sd_notify(message: str) -> bool:
+    """Send a notification to systemd if NOTIFY_SOCKET is set (no dependency on libsystemd)."""
+    path = os.environ.get("NOTIFY_SOCKET")
+    if not path:
+        return False
+    if path.startswith("@"):
+        path = "\0" + path[1:]
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        try:
+            s.sendto(message.encode(), path)
+        except OSError:
+            return False
+    return True
+
+
+class Histogram:
+    """Fixed log-spaced bins from 1 us to 1 s: O(1) add, no allocation, percentiles."""
+
+    def __init__(self, lo_s: float = 1e-6, hi_s: float = 1.0, bins: int = 240):
+        self.edges = np.geomspace(lo_s, hi_s, bins + 1)
+        self.counts = np.zeros(bins + 2, dtype=np.int64)
+        self._k = bins / math.log(hi_s / lo_s)
+        self._lo = lo_s
+        self.n = 0
+        self.max = 0.0
+
+    def add(self, x: float) -> None:
+        if x <= self._lo:
+            i = 0
+        else:
+            i = min(int(math.log(x / self._lo) * self._k) + 1, len(self.counts) - 1)
+        self.counts[i] += 1
+        self.n += 1
+        if x > self.max:
+            self.max = x
+
+    def percentile(self, q: float) -> float:
+        if not self.n:
+            return 0.0
+        target = q / 100.0 * self.n
+        c = np.cumsum(self.counts)
+        i = int(np.searchsorted(c, target))
+        if i == 0:
+            return float(self._lo)
+        return float(self.edges[min(i, len(self.edges) - 1)])  # upper edge of the bin
+
+
+@dataclass
+class LoopStats:
+    compute: Histogram
+    lateness: Histogram
+    missed_deadlines: int = 0
+    streak: int = 0
+    longest_streak: int = 0
+    cycles: int = 0
+
+    def as_dict(self) -> dict:
+        return {"cycles": self.cycles, "missed_deadlines": self.missed_deadlines,
+                "longest_overrun_streak": self.longest_streak,
+                "compute_p50_s": self.compute.percentile(50), "compute_p99_s": self.compute.percentile(99),
+                "compute_max_s": self.compute.max,
+                "lateness_p50_s": self.lateness.percentile(50), "lateness_p99_s": self.lateness.percentile(99),
+                "lateness_max_s": self.lateness.max}
+
+
+def try_realtime(priority: int, cpu: int | None) -> dict:
+    got = {}
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        got["sched"] = f"SCHED_FIFO {priority}"
+    except (PermissionError, OSError) as err:
+        got["sched"] = f"SCHED_OTHER ({err.strerror or err})"
+    try:
+        MCL_CURRENT, MCL_FUTURE = 1, 2
+        if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            got["mlockall"] = True
+        else:
+            got["mlockall"] = f"refused ({os.strerror(ctypes.get_errno())})"
+    except AttributeError:
+        got["mlockall"] = "unavailable"
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            got["cpu"] = cpu
+        except OSError as err:
+            got["cpu"] = f"refused ({err.strerror})"
+    return got
+
+
+class Daemon:
+    def __init__(self, rig, loop: ControlLoop, socket_path: str, clock: str = "realtime",
+                 priority: int = 80, cpu: int | None = None):
+        self.rig = rig
+        self.loop = loop
+        self.clock = clock
+        self.period_s = 1.0 / rig.loop.rate_hz
+        self.stats = LoopStats(Histogram(), Histogram())
+        self.server = CommandServer(socket_path, self.handle)
+        self.priority, self.cpu = priority, cpu
+        self._stop = False
+        self._ready_sent = False
+        wd = os.environ.get("WATCHDOG_USEC")
+        self._watchdog_every = max(1, int(int(wd) / 2e6 / self.period_s)) if wd else 0
+
+    # -- commands from the socket ------------------------------------------------------------
+
+    def handle(self, cmd: str, args, peer) -> dict:
+        loop = self.loop
+        try:
+            if cmd == "status":
+                out = loop.status()
+                out["loop"] = self.stats.as_dict()
+                return out
+            if cmd == "faults":
+                return {"faults": [f.as_dict() for f in loop.supervisor.history],
+                        "latched": loop.fault.as_dict() if loop.fault else None}
+            if cmd == "engage":
+                loop.engage()
+            elif cmd == "park":
+                loop.park()
+            elif cmd == "stop":
+                loop.stop()
+            elif cmd == "estop":
+                loop.estop()
+            elif cmd == "reset":
+                loop.reset()
+            elif cmd == "move":
+                pose = list(args.pose[:3]) + [math.radians(a) for a in args.pose[3:]]
+                loop.move(np.array(pose), args.duration_s)
+            else:
+                raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
+        except LoopRefused as err:
+            raise CommandRefused("refused", str(err)) from None
+        except CommandRejected as err:
+            raise CommandRefused("rejected", str(err)) from None
+        except ValueError as err:  # trajectory refusals and the like: nothing moved
+            raise CommandRefused("rejected", str(err)) from None
+        log.info("command_accepted", cmd=cmd, uid=peer.uid, state=loop.state.value)
+        return {"state": loop.state.value}
+
+    def request_stop(self, *_):
+        self._stop = True
+
+    # -- the clock ------------------------------------------------------------------------------
+
+    def _after_cycle(self) -> None:
+        if not self._ready_sent and self.loop.state is State.STANDBY:
+            self._ready_sent = True
+            sd_notify("READY=1")
+            log.info("ready", state=self.loop.state.value)
+        if self._watchdog_every and self.stats.cycles % self._watchdog_every == 0:
+            sd_notify("WATCHDOG=1")
+
+    def run(self, max_cycles: int | None = None) -> int:
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+        got = try_realtime(self.priority, self.cpu) if self.clock == "realtime" else {}
+        log.info("loop_started", clock=self.clock, rate_hz=self.rig.loop.rate_hz, **got)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        period_ns = int(round(self.period_s * 1e9))
+        board = self.loop.board
+        st = self.stats
+        next_ns = time.monotonic_ns()
+        parking = False
+        try:
+            while True:
+                if self._stop and not parking:
+                    parking = True
+                    sd_notify("STOPPING=1")
+                    log.info("stopping", state=self.loop.state.value)
+                    if self.loop.state in (State.ENGAGED, State.ENGAGING):
+                        try:
+                            self.loop.park()
+                        except LoopRefused:
+                            pass
+                if parking and self.loop.state not in (State.PARKING, State.ENGAGING, State.ENGAGED):
+                    break
+                if max_cycles is not None and st.cycles >= max_cycles:
+                    break
+                wake = time.monotonic_ns()
+                lateness = (wake - next_ns) / 1e9 if self.clock == "realtime" else 0.0
+                t0 = time.perf_counter()
+                self.loop.cycle(lateness, st.streak)
+                compute = time.perf_counter() - t0
+                st.compute.add(compute)
+                st.lateness.add(max(lateness, 0.0))
+                st.cycles += 1
+                if self.clock == "lockstep":
+                    board.advance(self.period_s)
+                    self.server.poll(0.0002)
+                    self._after_cycle()
+                    continue
+                next_ns += period_ns
+                now = time.monotonic_ns()
+                slack = (next_ns - now) / 1e9
+                if slack > 0.0002:
+                    self.server.poll(min(0.5 * slack, 0.0003))
+                if hasattr(board, "advance"):
+                    board.advance(self.period_s)  # the simulated rig runs in real time too
+                self._after_cycle()
+                now = time.monotonic_ns()
+                if now > next_ns:
+                    skipped = (now - next_ns) // period_ns + 1
+                    st.missed_deadlines += int(skipped)
+                    st.streak += int(skipped)
+                    st.longest_streak = max(st.longest_streak, st.streak)
+                    next_ns += skipped * period_ns
+                else:
+                    st.streak = 0
+                sleep_until_ns(next_ns)
+        finally:
+            gc.enable()
+            self.server.close()
+            board.close()
+            log.info("loop_stopped", state=self.loop.state.value, **self.stats.as_dict())
+        return 0

@@ -1,0 +1,123 @@
+"""The daemon as a real subprocess on a real Unix socket, driven by stewartctl subprocesses.
+
+The lockstep clock runs the simulated rig as fast as the machine allows (same cycle, same
+socket); one test runs the realtime clock for a second to see it keep its rate.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import REPO_ROOT
+
+
+def ctl(sock, *args, timeout=30):
+    return subprocess.run([sys.executable, "-m", "stewartd.cli.stewartctl", "--socket", str(sock), *args],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def status(sock):
+    p = ctl(sock, "status", "--json")
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout)
+
+
+def wait_for(sock, pred, timeout_s=60.0):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if os.path.exists(sock):
+            p = ctl(sock, "status", "--json")
+            if p.returncode == 0:
+                st = json.loads(p.stdout)
+                if pred(st):
+                    return st
+        time.sleep(0.1)
+    raise AssertionError(f"condition not reached within {timeout_s} s")
+
+
+@pytest.fixture()
+def daemon(tmp_path):
+    sock = tmp_path / "stewartd.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/motion-bed.toml",
+                             "--socket", str(sock), "--clock", "lockstep"], cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        yield proc, sock
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(10)
+
+
+def test_engage_move_refusal_garbage_and_sigterm_park(daemon):
+    proc, sock = daemon
+    st = status(sock)
+    assert st["state"] == "STANDBY" and set(st["loop"]) >= {"missed_deadlines", "lateness_p99_s", "compute_p99_s"}
+    assert len(st["pose"]) == 6 and len(st["leg_lengths_m"]) == 6 and st["faults"] == []
+    p = ctl(sock, "move", "0", "0", "0.05", "0", "0", "0", "--duration", "1")
+    assert p.returncode == 1 and "STANDBY" in p.stderr  # refused with the state
+    assert ctl(sock, "engage").returncode == 0
+    st = wait_for(sock, lambda st: st["state"] == "ENGAGED", 90)
+    assert max(abs(x) for x in st["pose"]) < 0.003
+    # out of the workspace: refused, nothing moves
+    p = ctl(sock, "move", "0.3", "0.3", "0.3", "0", "0", "0", "--duration", "2")
+    assert p.returncode == 1 and "leg" in p.stderr
+    assert max(abs(x) for x in status(sock)["pose"]) < 0.003
+    # garbage and an oversized frame on the socket do not disturb the loop
+    before = status(sock)["loop"]["cycles"]
+    for payload in (b"\x00\x00\x00\x05garbage", b"\xff\xff\xff\xffxx"):
+        with socket.socket(socket.AF_UNIX) as s:
+            s.connect(str(sock))
+            s.sendall(payload)
+            s.settimeout(2.0)
+            try:
+                s.recv(4096)
+            except OSError:
+                pass
+    st = status(sock)
+    assert st["loop"]["cycles"] > before and st["state"] == "ENGAGED"
+    # a real move
+    assert ctl(sock, "move", "0", "0", "0.04", "0", "0", "2", "--duration", "1").returncode == 0
+    st = wait_for(sock, lambda st: not st["busy"] and abs(st["pose"][2] - 0.04) < 0.003, 30)
+    # SIGTERM parks before exit
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=90)
+    assert proc.returncode == 0, err
+    stopped = [json.loads(line) for line in err.splitlines() if '"loop_stopped"' in line]
+    assert stopped and stopped[-1]["state"] == "STANDBY"
+
+
+def test_realtime_clock_keeps_its_rate(tmp_path):
+    sock = tmp_path / "rt.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/motion-bed.toml",
+                             "--socket", str(sock), "--clock", "realtime"], cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        st0 = wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        st1 = status(sock)
+        dt = time.monotonic() - t0
+        cycles = st1["loop"]["cycles"] - st0["loop"]["cycles"]
+        # 1 kHz against the wall clock, with room for the status round trips; missed cycles
+        # are counted, not hidden
+        assert 0.8 * dt * 1000 < cycles + st1["loop"]["missed_deadlines"] < 1.3 * dt * 1000 + 300
+        assert st1["loop"]["compute_p99_s"] > 0
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
+
+
+def test_stewartctl_says_when_the_daemon_is_not_running(tmp_path):
+    p = ctl(tmp_path / "none.sock", "status")
+    assert p.returncode == 1 and "not running" in p.stderr
