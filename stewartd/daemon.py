@@ -161,6 +161,8 @@ class Daemon:
         self.priority, self.cpu = priority, cpu
         self._stop = False
         self._ready_sent = False
+        self._run = None  # (scenario, t0 index, arrays) of a profile being run
+        self.last_run: dict | None = None
         wd = os.environ.get("WATCHDOG_USEC")
         self._watchdog_every = max(1, int(int(wd) / 2e6 / self.period_s)) if wd else 0
 
@@ -172,6 +174,9 @@ class Daemon:
             if cmd == "status":
                 out = loop.status()
                 out["loop"] = self.stats.as_dict()
+                out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["scenario"].name}
+                              if self._run is not None else None)
+                out["last_run"] = self.last_run
                 return out
             if cmd == "faults":
                 return {"faults": [f.as_dict() for f in loop.supervisor.history],
@@ -189,6 +194,8 @@ class Daemon:
             elif cmd == "move":
                 pose = list(args.pose[:3]) + [math.radians(a) for a in args.pose[3:]]
                 loop.move(np.array(pose), args.duration_s)
+            elif cmd == "run":
+                return self._start_run(args)
             else:
                 raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
         except LoopRefused as err:
@@ -200,12 +207,74 @@ class Daemon:
         log.info("command_accepted", cmd=cmd, uid=peer.uid, state=loop.state.value)
         return {"state": loop.state.value}
 
+    def _start_run(self, args) -> dict:
+        """Run a scenario's profile (its plant overrides and faults are for SIL runs of
+        ``stewartctl sim`` and are ignored here). Arrays for the tracking summary are allocated
+        now, not in the cycle."""
+        import tomllib
+
+        from stewartd.scenario import BUILT_IN, check_rig, load_scenario, parse_scenario
+
+        text = args.scenario
+        if text in BUILT_IN:
+            sc = load_scenario(text)
+        else:
+            try:
+                sc = parse_scenario(tomllib.loads(text), "<run request>", "request")
+            except tomllib.TOMLDecodeError as err:
+                raise CommandRefused("bad_args", f"scenario is neither a built-in name nor TOML: {err}",
+                                     "args.scenario") from None
+        check_rig(sc, self.rig)
+        duration = args.duration_s if args.duration_s is not None else sc.duration_s
+        traj = self.loop.run(sc.build_profile(self.rig.trajectory.ramp_s, duration))
+        n = len(traj)
+        self._run = {"scenario": sc, "k": 0, "n": n, "duration_s": duration,
+                     "t": np.asarray(traj.t_s).copy(), "cmd": np.full((n, 6), np.nan),
+                     "meas": np.full((n, 6), np.nan)}
+        self.last_run = None
+        log.info("run_started", scenario=sc.name, duration_s=duration)
+        return {"state": self.loop.state.value, "samples": n, "duration_s": float(traj.t_s[-1])}
+
+    def _record_run(self) -> None:
+        r = self._run
+        k = r["k"]
+        if k < r["n"]:
+            r["cmd"][k] = self.loop.pose_cmd
+            r["meas"][k] = self.loop.pose_meas
+            r["k"] = k + 1
+        if r["k"] >= r["n"] or not self.loop.busy:
+            self._run = None
+            self.last_run = self._summarise_run(r)
+            log.info("run_finished", scenario=r["scenario"].name, state=self.loop.state.value)
+
+    def _summarise_run(self, r) -> dict:
+        from stewartd import metrics
+        from stewartd.workspace import AXES
+
+        out = {"scenario": r["scenario"].name, "completed": r["k"] >= r["n"], "axes": {}}
+        k = r["k"]
+        for axis, freqs in r["scenario"].excited_axes().items():
+            a = AXES.index(axis)
+            scale = 57.29577951308232 if a >= 3 else 1.0
+            try:
+                m = metrics.axis_tracking(r["t"][:k], r["cmd"][:k, a], r["meas"][:k, a], freqs,
+                                          end_s=r["duration_s"], scale=scale)
+            except ValueError as err:
+                out["note"] = str(err)
+                break
+            out["axes"][axis] = {"frequencies_hz": freqs, "amplitude_error": m["amplitude_error"],
+                                 "phase_lag_deg": m["phase_lag_deg"], "rms_error": m["rms_error"],
+                                 "unit": "deg" if a >= 3 else "m"}
+        return out
+
     def request_stop(self, *_):
         self._stop = True
 
     # -- the clock ------------------------------------------------------------------------------
 
     def _after_cycle(self) -> None:
+        if self._run is not None:
+            self._record_run()
         if not self._ready_sent and self.loop.state is State.STANDBY:
             self._ready_sent = True
             sd_notify("READY=1")

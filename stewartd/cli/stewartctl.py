@@ -229,6 +229,43 @@ def _move(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    text = Path(args.profile).read_text(encoding="utf-8") if Path(args.profile).is_file() else args.profile
+    r = _daemon(args, "run", {"scenario": text, "duration_s": args.duration})
+    if r is None:
+        return 1
+    total = r["duration_s"]
+    import time
+
+    while True:  # progress bar until the profile ends
+        st = _daemon(args, "status")
+        if st is None:
+            return 1
+        run = st.get("run")
+        if run is None:
+            break
+        done = int(run["progress"] * 40)
+        sys.stderr.write(f"\r[{'#' * done}{'.' * (40 - done)}] {run['progress'] * total:5.1f}/{total:.1f} s")
+        sys.stderr.flush()
+        time.sleep(0.2)
+    sys.stderr.write("\n")
+    last = st.get("last_run") or {}
+    if st["faults"]:
+        f = st["faults"][0]
+        print(f"run ended by a fault: {f['code']}: {f['message']}", file=sys.stderr)
+        return 1
+    for axis, m in last.get("axes", {}).items():
+        k, u = (1.0, "deg") if m["unit"] == "deg" else (1e3, "mm")
+        freqs = ", ".join(f"{f:g} Hz: {e * 100:+.1f} % / {p:+.1f} deg"
+                          for f, e, p in zip(m["frequencies_hz"], m["amplitude_error"], m["phase_lag_deg"]))
+        print(f"  {axis:6s} amplitude error / phase lag  {freqs};  rms {m['rms_error'] * k:.3f} {u}")
+    if last.get("note"):
+        print(f"  {last['note']}")
+    return 0
+
+
 def _faults(args: argparse.Namespace) -> int:
     r = _daemon(args, "faults")
     if r is None:
@@ -262,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
         move.add_argument(axis, type=float)
     move.add_argument("--duration", type=float, required=True, help="seconds")
     move.set_defaults(func=_move)
+    run = sub.add_parser("run", help="run a profile: a built-in scenario name or a scenario TOML file")
+    run.add_argument("profile")
+    run.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    run.set_defaults(func=_run)
     faults = sub.add_parser("faults", help="fault history")
     faults.add_argument("--json", action="store_true")
     faults.set_defaults(func=_faults)

@@ -88,6 +88,12 @@ def test_engage_move_refusal_garbage_and_sigterm_park(daemon):
     # a real move
     assert ctl(sock, "move", "0", "0", "0.04", "0", "0", "2", "--duration", "1").returncode == 0
     st = wait_for(sock, lambda st: not st["busy"] and abs(st["pose"][2] - 0.04) < 0.003, 30)
+    # back to neutral, then the paper's profile (short) with a progress bar and a summary
+    assert ctl(sock, "move", "0", "0", "0", "0", "0", "0", "--duration", "1").returncode == 0
+    wait_for(sock, lambda st: not st["busy"], 30)
+    p = ctl(sock, "run", "paper-angular", "--duration", "10", timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "roll" in p.stdout and "amplitude error" in p.stdout
     # SIGTERM parks before exit
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=90)
