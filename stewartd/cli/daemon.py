@@ -25,7 +25,21 @@ def _configure_logging() -> None:
                         logger_factory=structlog.PrintLoggerFactory(file=sys.stderr))
 
 
-def build(rig, backend: str, seed: int = 0):
+def parse_sil_fault(text: str):
+    """``KIND:AT_S[:LEG[:OFFSET_V]]`` (e.g. ``lvdt_break:12.5:3``) to a plant Fault."""
+    from hal.sil import Fault
+
+    parts = text.split(":")
+    try:
+        kind, at_s = parts[0], float(parts[1])
+        leg = int(parts[2]) if len(parts) > 2 and parts[2] else None
+        offset = float(parts[3]) if len(parts) > 3 else 0.0
+    except (IndexError, ValueError):
+        raise ValueError(f"--sil-fault {text!r}: expected KIND:AT_S[:LEG[:OFFSET_V]]") from None
+    return Fault(kind, at_s, leg, offset)
+
+
+def build(rig, backend: str, seed: int = 0, faults=()):
     """Board, controller and loop for ``rig`` (the daemon and the tests share this)."""
     import numpy as np
 
@@ -35,7 +49,8 @@ def build(rig, backend: str, seed: int = 0):
     from stewartd.loop import ControlLoop, settled_pose
     from stewartd.workspace import sample_reachable
 
-    options = {"seed": seed, "initial_pose": settled_pose(rig)} if backend == "sil" else {}
+    options = ({"seed": seed, "initial_pose": settled_pose(rig), "faults": tuple(faults)}
+               if backend == "sil" else {})
     board = open_board(backend, rig, **options)
     board.activate()
     cls = controller_class(rig.controller.name)
@@ -67,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--socket", default=DEFAULT_SOCKET, help=f"command socket (default {DEFAULT_SOCKET})")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="SIL plant seed")
+    parser.add_argument("--sil-fault", action="append", default=[], metavar="KIND:AT_S[:LEG]",
+                        help="rehearsals and tests: inject a plant fault at a simulated time")
     parser.add_argument("--check", action="store_true",
                         help="validate the configuration, print the rig summary and exit")
     args = parser.parse_args(argv)
@@ -90,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     from stewartd.daemon import Daemon
 
     try:
-        loop = build(rig, args.backend, args.seed)
+        faults = [parse_sil_fault(f) for f in args.sil_fault]
+        loop = build(rig, args.backend, args.seed, faults)
         daemon = Daemon(rig, loop, args.socket, clock=args.clock)
     except (OSError, ValueError) as err:
         print(f"stewartd: cannot start: {err}", file=sys.stderr)

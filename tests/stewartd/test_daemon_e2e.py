@@ -43,12 +43,16 @@ def wait_for(sock, pred, timeout_s=60.0):
     raise AssertionError(f"condition not reached within {timeout_s} s")
 
 
+def start(sock, *extra):
+    return subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/motion-bed.toml",
+                             "--socket", str(sock), *extra], cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 @pytest.fixture()
 def daemon(tmp_path):
     sock = tmp_path / "stewartd.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/motion-bed.toml",
-                             "--socket", str(sock), "--clock", "lockstep"], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start(sock, "--clock", "lockstep")
     try:
         wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
         yield proc, sock
@@ -114,9 +118,10 @@ def test_realtime_clock_keeps_its_rate(tmp_path):
         st1 = status(sock)
         dt = time.monotonic() - t0
         cycles = st1["loop"]["cycles"] - st0["loop"]["cycles"]
-        # 1 kHz against the wall clock, with room for the status round trips; missed cycles
-        # are counted, not hidden
-        assert 0.8 * dt * 1000 < cycles + st1["loop"]["missed_deadlines"] < 1.3 * dt * 1000 + 300
+        # 1 kHz against the wall clock, with room for the status round trips: most periods
+        # ran a cycle, and the ones that did not are counted as missed, not hidden
+        assert 0.7 * dt * 1000 < cycles < 1.3 * dt * 1000 + 300
+        assert cycles + st1["loop"]["missed_deadlines"] < 1.3 * dt * 1000 + 300
         assert st1["loop"]["compute_p99_s"] > 0
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -127,3 +132,64 @@ def test_realtime_clock_keeps_its_rate(tmp_path):
 def test_stewartctl_says_when_the_daemon_is_not_running(tmp_path):
     p = ctl(tmp_path / "none.sock", "status")
     assert p.returncode == 1 and "not running" in p.stderr
+
+
+def test_lvdt_break_faults_to_a_stop_with_no_cushion_impact(tmp_path):
+    sock = tmp_path / "brk.sock"
+    # the break comes 25 s into the simulated run: after the 20.5 s engage, while moving
+    proc = start(sock, "--clock", "lockstep", "--sil-fault", "lvdt_break:25.0:3")
+    try:
+        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        assert ctl(sock, "engage").returncode == 0
+        wait_for(sock, lambda st: st["state"] == "ENGAGED", 90)
+        ctl(sock, "move", "0", "0", "0.04", "0", "0", "0", "--duration", "4")
+        st = wait_for(sock, lambda st: st["state"] == "FAULT", 60)
+        assert st["faults"][0]["code"] == "sensor_rail" and "leg 3" in st["faults"][0]["message"]
+        assert st["valve_v"] == [0.0] * 6
+        time.sleep(1.0)  # simulated seconds pass: the locked legs stay off their cushions
+        st = status(sock)
+        legs = [y for i, y in enumerate(st["leg_lengths_m"]) if i != 2]  # leg 3 reads the rail
+        assert min(legs) > 1.1 + 0.02 and max(legs) < 1.9 - 0.02
+        p = ctl(sock, "reset")
+        assert p.returncode == 1 and "cause is still there" in p.stderr
+        faults = ctl(sock, "faults")
+        assert faults.returncode == 0 and "sensor_rail" in faults.stdout
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=60)
+
+
+def test_stalled_and_flooding_clients_do_not_stop_the_realtime_loop(tmp_path):
+    sock = tmp_path / "flood.sock"
+    proc = start(sock, "--clock", "realtime")
+    try:
+        st0 = wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        stalled = socket.socket(socket.AF_UNIX)
+        stalled.connect(str(sock))
+        stalled.sendall(b"\x00\x00\x01\x00half a frame")  # and never the rest
+        flooder = socket.socket(socket.AF_UNIX)
+        flooder.connect(str(sock))
+        from stewartd.protocol import encode_frame
+
+        frame = encode_frame({"id": 1, "cmd": "status"})
+        t0 = time.monotonic()
+        flooder.setblocking(False)
+        while time.monotonic() - t0 < 1.0:  # a client that floods and never reads
+            try:
+                flooder.send(frame * 50)
+            except (BlockingIOError, BrokenPipeError, ConnectionResetError):
+                time.sleep(0.001)
+        st1 = status(sock)
+        dt = time.monotonic() - t0
+        cycles = st1["loop"]["cycles"] - st0["loop"]["cycles"]
+        # still on rate: at least 70 % of the wall time's cycles ran rather than being skipped
+        # (a generous bound: this machine is shared and the flooder runs on the same two
+        # cores), and the loop answers
+        assert cycles > 0.7 * 1000 * dt, st1["loop"]
+        assert st1["state"] == "STANDBY"
+        stalled.close()
+        flooder.close()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
