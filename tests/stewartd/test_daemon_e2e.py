@@ -136,13 +136,14 @@ def test_stewartctl_says_when_the_daemon_is_not_running(tmp_path):
 
 def test_lvdt_break_faults_to_a_stop_with_no_cushion_impact(tmp_path):
     sock = tmp_path / "brk.sock"
-    # the break comes 25 s into the simulated run: after the 20.5 s engage, while moving
-    proc = start(sock, "--clock", "lockstep", "--sil-fault", "lvdt_break:25.0:3")
+    # the break comes 30 s into the simulated run, after the 20.5 s engage: while holding at
+    # neutral or moving (lockstep runs several times faster than the status polls here)
+    proc = start(sock, "--clock", "lockstep", "--sil-fault", "lvdt_break:30.0:3")
     try:
         wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
         assert ctl(sock, "engage").returncode == 0
-        wait_for(sock, lambda st: st["state"] == "ENGAGED", 90)
-        ctl(sock, "move", "0", "0", "0.04", "0", "0", "0", "--duration", "4")
+        wait_for(sock, lambda st: st["state"] in ("ENGAGED", "FAULT"), 90)
+        ctl(sock, "move", "0", "0", "0.04", "0", "0", "0", "--duration", "20")  # refused if already FAULT
         st = wait_for(sock, lambda st: st["state"] == "FAULT", 60)
         assert st["faults"][0]["code"] == "sensor_rail" and "leg 3" in st["faults"][0]["message"]
         assert st["valve_v"] == [0.0] * 6
