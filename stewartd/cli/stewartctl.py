@@ -128,21 +128,24 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def axis_line(axis: str, m: dict) -> str:
+    """One axis of a tracking summary: amplitude error and phase lag per frequency, RMS."""
+    k, u = (1.0, "deg") if m["unit"] == "deg" else (1e3, "mm")
+    freqs = ", ".join(f"{f:g} Hz: {e * 100:+.1f} % / {p:+.1f} deg"
+                      for f, e, p in zip(m["frequencies_hz"], m["amplitude_error"], m["phase_lag_deg"]))
+    line = f"  {axis:6s} amplitude error / phase lag  {freqs};  rms {m['rms_error'] * k:.3f} {u}"
+    if "peak_error" in m:
+        line += f", peak {m['peak_error'] * k:.3f} {u}"
+    return line
+
+
 def format_sim(s: dict) -> str:
     from stewartd.workspace import AXES
 
     lines = [f"{s['controller']} on {s['scenario']}"]
     for a in AXES:
-        if a not in s:
-            continue
-        m = s[a]
-        unit = m["unit"]
-        k = 1.0 if unit == "deg" else 1e3
-        u = "deg" if unit == "deg" else "mm"
-        freqs = ", ".join(f"{f:g} Hz: {e * 100:+.1f} % / {p:+.1f} deg"
-                          for f, e, p in zip(m["frequencies_hz"], m["amplitude_error"], m["phase_lag_deg"]))
-        lines.append(f"  {a:6s} amplitude error / phase lag  {freqs};  rms {m['rms_error'] * k:.3f} {u}, "
-                     f"peak {m['peak_error'] * k:.3f} {u}")
+        if a in s:
+            lines.append(axis_line(a, s[a]))
     t = s["timing"]
     lines.append(f"  legs: rms error {s['leg_rms_error_m'] * 1e3:.3f} mm, peak {s['leg_peak_error_m'] * 1e3:.3f} mm;"
                  f" min cushion margin {s['min_cushion_margin_m'] * 1e3:.1f} mm; peak leg speed "
@@ -185,15 +188,22 @@ def _daemon(args: argparse.Namespace, cmd: str, cmd_args: dict | None = None):
     return None
 
 
+def _query(args: argparse.Namespace, cmd: str):
+    """A read-only daemon query; prints it as JSON when --json was given. Returns (result,
+    done): done when nothing is left to print (failure or JSON)."""
+    r = _daemon(args, cmd)
+    if r is not None and args.json:
+        print(json.dumps(r, indent=2))
+        return r, True
+    return r, r is None
+
+
 def _status(args: argparse.Namespace) -> int:
     import math
 
-    st = _daemon(args, "status")
-    if st is None:
-        return 1
-    if args.json:
-        print(json.dumps(st, indent=2))
-        return 0
+    st, done = _query(args, "status")
+    if done:
+        return 0 if st is not None else 1
     p = st["pose"]
     lp = st["loop"]
     print(f"state   {st['state']}" + ("  (moving)" if st.get("busy") else ""))
@@ -257,22 +267,16 @@ def _run(args: argparse.Namespace) -> int:
         print(f"run ended by a fault: {f['code']}: {f['message']}", file=sys.stderr)
         return 1
     for axis, m in last.get("axes", {}).items():
-        k, u = (1.0, "deg") if m["unit"] == "deg" else (1e3, "mm")
-        freqs = ", ".join(f"{f:g} Hz: {e * 100:+.1f} % / {p:+.1f} deg"
-                          for f, e, p in zip(m["frequencies_hz"], m["amplitude_error"], m["phase_lag_deg"]))
-        print(f"  {axis:6s} amplitude error / phase lag  {freqs};  rms {m['rms_error'] * k:.3f} {u}")
+        print(axis_line(axis, m))
     if last.get("note"):
         print(f"  {last['note']}")
     return 0
 
 
 def _faults(args: argparse.Namespace) -> int:
-    r = _daemon(args, "faults")
-    if r is None:
-        return 1
-    if args.json:
-        print(json.dumps(r, indent=2))
-        return 0
+    r, done = _query(args, "faults")
+    if done:
+        return 0 if r is not None else 1
     if not r["faults"]:
         print("no faults")
     for f in r["faults"]:
