@@ -43,7 +43,7 @@ import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
 from stewartd.bounds import m1_bounds
-from stewartd.dynamics import BodyParameters, linkspace, linkspace_inertia_many
+from stewartd.dynamics import BodyParameters, gravity_many, linkspace, linkspace_inertia_many
 from stewartd.workspace import sample_boundary, sample_reachable
 
 if TYPE_CHECKING:
@@ -183,10 +183,7 @@ def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
         lam = max(lam, float(np.linalg.norm(E, 2, axis=(1, 2)).max()))
         ev = np.linalg.eigvalsh(M1)
         sig_lo, sig_hi = min(sig_lo, float(ev[:, 0].min())), max(sig_hi, float(ev[:, -1].max()))
-        G = np.zeros((len(P_region), 6))
-        G[:, 2] = b.mass_kg * b.gravity_m_s2
-        if any(b.com_offset_m):
-            G = _gravity_many(P_region, b)
+        G = gravity_many(P_region, b)
         G1 = np.einsum("nji,nj->ni", J_inv, G)  # J^-T G
         g1_max = max(g1_max, float(np.linalg.norm(G1, axis=1).max()))
         g_max = max(g_max, float(np.linalg.norm(np.einsum("nij,nj->ni", M1_inv, G1), axis=1).max()))
@@ -229,22 +226,4 @@ def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
     return Design(M1_bar, M1_bar_inv, K, P, PB, lam, g_max, kappa, g1_max, kappa1, float(v_max),
                   float(a_max), sig_lo, sig_hi, eta, R_z, eta1, R_z1, len(P_region), region,
                   ctl.s1_per_s, ctl.eps, ctl.eps1, math.sqrt(6) * v_free)
-
-
-def _gravity_many(poses: np.ndarray, body: BodyParameters) -> np.ndarray:
-    """G (N, 6) with a centre-of-mass offset: m g [e_z; -A^T e_z], A = R S(c) Q."""
-    from stewartd.geometry import rotation_entries, skew
-
-    n = len(poses)
-    a, b, g = poses[:, 3], poses[:, 4], poses[:, 5]
-    ca, sa, cb, sb, cg, sg = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(g), np.sin(g)
-    zero, one = np.zeros(n), np.ones(n)
-    Q = np.stack([cb * cg, sg, zero, -cb * sg, cg, zero, sb, zero, one], axis=-1).reshape(n, 3, 3)
-    R = np.stack(rotation_entries(ca, sa, cb, sb, cg, sg), axis=-1).reshape(n, 3, 3)
-    A = R @ (skew(body.com_offset_m) @ Q)
-    mg = body.mass_kg * body.gravity_m_s2
-    G = np.zeros((n, 6))
-    G[:, 2] = mg
-    G[:, 3:] = -mg * A[:, 2, :]
-    return G
 

@@ -219,30 +219,46 @@ def linkspace(rig: "RigConfig", pose, pose_rate, body: BodyParameters | None = N
 # -- many poses (for bounds over the workspace) ----------------------------------------------
 
 
-def mass_matrix_many(poses: np.ndarray, body: BodyParameters) -> np.ndarray:
-    """M (N, 6, 6) for poses (N, 6): the batched form of :func:`mass_matrix`."""
-    poses = np.asarray(poses, dtype=float)
+def _offset_frames_many(poses: np.ndarray, body: BodyParameters):
+    """Q (N, 3, 3) and, for an offset centre of mass, S(c) Q and A = R S(c) Q (else None)."""
     n = len(poses)
     a, b, g = poses[:, 3], poses[:, 4], poses[:, 5]
     cb, sb, cg, sg = np.cos(b), np.sin(b), np.cos(g), np.sin(g)
     zero, one = np.zeros(n), np.ones(n)
     Q = np.stack([cb * cg, sg, zero, -cb * sg, cg, zero, sb, zero, one], axis=-1).reshape(n, 3, 3)
-    m = body.mass_kg
-    Ic = np.diag(body.inertia_kg_m2)
-    M = np.zeros((n, 6, 6))
-    M[:, 0, 0] = M[:, 1, 1] = M[:, 2, 2] = m
-    QT = np.swapaxes(Q, 1, 2)
-    M[:, 3:, 3:] = QT @ Ic @ Q
     c = body.com_offset_m
-    if c[0] or c[1] or c[2]:
-        ca, sa = np.cos(a), np.sin(a)
-        R = np.stack(rotation_entries(ca, sa, cb, sb, cg, sg), axis=-1).reshape(n, 3, 3)
-        ScQ = skew(c) @ Q
-        A = R @ ScQ
+    if not (c[0] or c[1] or c[2]):
+        return Q, None, None
+    R = np.stack(rotation_entries(np.cos(a), np.sin(a), cb, sb, cg, sg), axis=-1).reshape(n, 3, 3)
+    ScQ = skew(c) @ Q
+    return Q, ScQ, R @ ScQ
+
+
+def mass_matrix_many(poses: np.ndarray, body: BodyParameters) -> np.ndarray:
+    """M (N, 6, 6) for poses (N, 6): the batched form of :func:`mass_matrix`."""
+    poses = np.asarray(poses, dtype=float)
+    Q, ScQ, A = _offset_frames_many(poses, body)
+    m = body.mass_kg
+    M = np.zeros((len(poses), 6, 6))
+    M[:, 0, 0] = M[:, 1, 1] = M[:, 2, 2] = m
+    M[:, 3:, 3:] = np.swapaxes(Q, 1, 2) @ np.diag(body.inertia_kg_m2) @ Q
+    if A is not None:
         M[:, :3, 3:] = -m * A
         M[:, 3:, :3] = -m * np.swapaxes(A, 1, 2)
         M[:, 3:, 3:] += m * (np.swapaxes(ScQ, 1, 2) @ ScQ)
     return M
+
+
+def gravity_many(poses: np.ndarray, body: BodyParameters) -> np.ndarray:
+    """G (N, 6) for poses (N, 6): the batched form of :func:`gravity`, m g [e_z; -A^T e_z]."""
+    poses = np.asarray(poses, dtype=float)
+    _, _, A = _offset_frames_many(poses, body)
+    mg = body.mass_kg * body.gravity_m_s2
+    G = np.zeros((len(poses), 6))
+    G[:, 2] = mg
+    if A is not None:
+        G[:, 3:] = -mg * A[:, 2, :]
+    return G
 
 
 def linkspace_inertia_many(rig: "RigConfig", poses: np.ndarray, body: BodyParameters,

@@ -193,8 +193,7 @@ class ControlLoop:
             raise CommandRefused(self.state, "nothing is moving")
         self._traj = None
         self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
-        if self.state is not State.ENGAGED:
-            self.state = State.ENGAGED if self.state is State.ENGAGING else self.state
+        self.state = State.ENGAGED  # holding is engaged (a stopped park no longer waits forever)
 
     def estop(self) -> None:
         self._traj = None
@@ -244,9 +243,7 @@ class ControlLoop:
     # -- the cycle ---------------------------------------------------------------------------
 
     def _cause_present(self) -> bool:
-        lv = self.board.read().volts[:6]
-        sup = self.supervisor
-        return bool(((lv <= sup.rail_lo_v + sup.rail_tol_v) | (lv >= sup.rail_hi_v - sup.rail_tol_v)).any())
+        return bool(self.supervisor.railed(self.board.read().volts).any())
 
     def _latch(self, fault: Fault) -> None:
         if self.state is State.ESTOP:
@@ -318,7 +315,7 @@ class ControlLoop:
         fault = self.supervisor.check_cycle(
             self.t_s, v, y, yd, self.pressures_pa, self.pose_meas if fk.converged else None,
             fk.converged, fk.reason, self.pose_cmd if moving else None,
-            self.controller.saturated_cycles > 0 and bool(np.abs(self.volts).max() >= max(self.rig.io.da_range_v)),
+            self.controller.saturated,
             missed_streak, moving, watch_host=self.watch_host and self.state is State.ENGAGED,
             y_cmd=self._y_sp if controlling else None)
         if fault is not None and self.state not in (State.FAULT, State.ESTOP):

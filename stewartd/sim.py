@@ -136,7 +136,6 @@ def run_scenario(rig: "RigConfig", scenario: Scenario, controller: str | None = 
         rec.pose_true[k] = truth.pose
         rec.supply_pa[k] = truth.supply_pa
         board.advance(dt)
-    rec.t_s[:] = traj.t_s[:n]
     board.close()
     result = SimResult(name, scenario.name, rec, design)
     result.summary = summarise(rig, scenario, result, ctl, run_s, plant)

@@ -7,8 +7,8 @@ workspace margin, against leg speed and acceleration limits (:func:`check_move`,
 (:meth:`Supervisor.limit_setpoint`), so even a jump that slipped through cannot reach the
 valves as a step.
 
-Measured side (:meth:`Supervisor.check_cycle`, once per cycle, preallocated, no allocation in
-the healthy path): leg within a margin of a cushion; pose angles beyond their limits (FK of the
+Measured side (:meth:`Supervisor.check_cycle`, once per cycle; a handful of small numpy
+temporaries, no Python objects in the healthy path): leg within a margin of a cushion; pose angles beyond their limits (FK of the
 measured legs); leg speed; chamber and supply pressure limits; sensor plausibility (LVDT at an
 AD rail, a frozen channel, an impossible rate of change); FK failing to converge; controller
 saturated too long; a streak of missed deadlines; commanded and measured pose diverging; host
@@ -150,6 +150,11 @@ class Supervisor:
         self.history: list[Fault] = []
         self._last_code: str | None = None
 
+    def railed(self, volts: np.ndarray) -> np.ndarray:
+        """Which LVDT channels (6,) sit at an AD rail (a broken wire, an unplugged sensor)."""
+        lv = volts[:6]
+        return (lv <= self.rail_lo_v + self.rail_tol_v) | (lv >= self.rail_hi_v - self.rail_tol_v)
+
     def host_seen(self) -> None:
         self._since_host_s = 0.0
 
@@ -181,7 +186,7 @@ class Supervisor:
                 worst = f
 
         lv = volts[:6]
-        rail = (lv <= self.rail_lo_v + self.rail_tol_v) | (lv >= self.rail_hi_v - self.rail_tol_v)
+        rail = self.railed(volts)
         if rail.any():
             i = int(np.argmax(rail))
             consider(make_fault("sensor_rail", t_s, leg=i + 1, volts=float(lv[i])))

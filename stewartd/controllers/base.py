@@ -37,6 +37,7 @@ class Controller(ABC):
         self.cycles = 0
         self.saturated_cycles = 0
         self.nonfinite_cycles = 0
+        self.saturated = False  # the last cycle had a valve at a rail
         self.force_n = np.zeros(6)
         self.volts = np.zeros(6)
 
@@ -51,11 +52,13 @@ class Controller(ABC):
             self.nonfinite_cycles += 1
             self.force_n[:] = 0.0
             self.volts[:] = 0.0
+            self.saturated = False
             return self.volts
         self.force_n[:] = u
         v = u / self.force_scale_n_per_v
         np.clip(v, self._lo, self._hi, out=self.volts)
-        if v.max() >= self._hi or v.min() <= self._lo:
+        self.saturated = bool(v.max() >= self._hi or v.min() <= self._lo)
+        if self.saturated:
             self.saturated_cycles += 1
         return self.volts
 

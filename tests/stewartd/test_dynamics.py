@@ -206,3 +206,13 @@ def test_nominal_body_is_the_configured_payload(motion_bed):
     assert body.mass_kg == 2000.0 and body.inertia_kg_m2 == (2000.0, 2000.0, 4000.0)
     np.testing.assert_array_equal(dyn.mass_matrix(motion_bed, np.zeros(6)),
                                   dyn.mass_matrix(motion_bed, np.zeros(6), body))
+
+
+def test_batched_gravity_matches_single(rig):
+    from stewartd.workspace import sample_reachable
+
+    poses = sample_reachable(rig, 30, seed=4)
+    for body in (BodyParameters.nominal(rig), BodyParameters.nominal(rig).scaled(1.2, 1.0, (0.05, -0.1, 0.15))):
+        many = dyn.gravity_many(poses, body)
+        for k, q in enumerate(poses):
+            np.testing.assert_allclose(many[k], dyn.gravity(rig, q, body), rtol=1e-13, atol=1e-9)

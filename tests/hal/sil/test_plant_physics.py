@@ -203,13 +203,10 @@ def test_six_legs_at_full_opening_drain_the_accumulator_then_recover(motion_bed)
     rec = run(plant, full, 1.0, record=lambda p: (p.truth.supply_pa, p.truth.accumulator_oil_m3,
                                                     *p.truth.leg_velocities_m_s))
     supply, oil, legv = rec[:, 0], rec[:, 1], rec[:, 2:]
-    # Flow balance over the first 0.2 s, while the accumulator still holds oil: the oil it
-    # gave equals the valves' draw (A_A y_dot on six legs) less the pump's delivery.
+    # Over the first 0.2 s the accumulator gives oil (the flow balance over the whole second
+    # is checked below).
     n = 200
-    drawn = h.piston_area_m2 * legv[:n].sum() * DT
     given = oil0 - oil[n - 1]
-    # (the pump's delivery is bookkept by the plant; its curve is checked below)
-    pumped = None
     assert given > 0.3e-3  # it drained noticeably (0.3 l in 0.2 s)
     # Supply pressure from the gas law at that oil volume (polytropic, absolute pressures).
     pre = h.accumulator_precharge_pa + 101325
