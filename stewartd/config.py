@@ -355,7 +355,9 @@ class SupervisorLimits(_Section):
     deadline_streak: PositiveInt
     divergence_m: Positive
     divergence_deg: Positive
-    host_timeout_s: Positive = Field(description="engaged without any host command this long: fade")
+    host_timeout_s: Positive = Field(description="streaming host silent this long while engaged: fade to neutral")
+    max_setpoint_jump_m: Positive = Field(
+        default=0.02, description="a streamed setpoint moving a leg more than this from the last one is refused")
     engage_s: Positive = Field(description="time of the smooth rise to neutral and of parking")
 
 
@@ -398,6 +400,34 @@ class Kinematics(_Section):
 
 class Loop(_Section):
     rate_hz: Annotated[float, Field(gt=0, le=20000, **_F)]
+    rt_priority: Annotated[int, Field(ge=1, le=99, strict=True)] = Field(
+        default=80, description="SCHED_FIFO priority of the realtime loop (when permitted)")
+    cpu: Annotated[int, Field(ge=0, strict=True)] | None = Field(
+        default=None, description="pin the loop to this CPU (when permitted); absent: no pinning")
+
+
+_OCTAL_MODE = r"^0?[0-7]{3}$"
+
+
+class DaemonSettings(_Section):
+    """The daemon's socket, permissions, logging and telemetry (stewartd.daemon)."""
+
+    socket_mode: Annotated[str, Field(pattern=_OCTAL_MODE, strict=True)] = Field(
+        default="0660", description="permission bits of the command socket, octal")
+    socket_group: Annotated[str, Field(min_length=1, strict=True)] | None = Field(
+        default=None, description="group of the command socket (name or number); absent: the daemon's")
+    permitted_users: tuple[Annotated[str, Field(min_length=1, strict=True)], ...] = Field(
+        default=(), description="users (names or uids) who may move the platform, beside root and the daemon's own")
+    permitted_groups: tuple[Annotated[str, Field(min_length=1, strict=True)], ...] = Field(
+        default=(), description="groups (names or gids) whose members may move the platform")
+    summary_interval_s: Positive = Field(default=60.0, description="period of the loop summary in the log")
+    telemetry_block_cycles: Annotated[int, Field(ge=1, le=1000, strict=True)] = Field(
+        default=50, description="cycles per telemetry message (and per recording frame)")
+    max_subscribers: Annotated[int, Field(ge=1, le=16, strict=True)] = 4
+
+    @property
+    def socket_mode_bits(self) -> int:
+        return int(self.socket_mode, 8)
 
 
 class RigInfo(_Section):
@@ -428,6 +458,7 @@ class RigConfig(_Section):
     estimator: Estimator
     trajectory: Trajectory
     supervisor: SupervisorLimits
+    daemon: DaemonSettings = DaemonSettings()
 
     # Derived data: computed once, on first use (the model is frozen, so it cannot go stale).
 

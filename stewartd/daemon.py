@@ -35,10 +35,11 @@ from dataclasses import dataclass
 import numpy as np
 import structlog
 
+from stewartd.loop import STATE_CODES, ControlLoop, State
 from stewartd.loop import CommandRefused as LoopRefused
-from stewartd.loop import ControlLoop, State
-from stewartd.protocol import CommandRefused, CommandServer
-from stewartd.supervisor import CommandRejected
+from stewartd.protocol import CommandRefused, CommandServer, ServerSetupError
+from stewartd.supervisor import FAULT_CODES, CommandRejected
+from stewartd.telemetry import FIELDS, TelemetryTap, TelemetryValueError, make_header, stream_rows
 
 log = structlog.get_logger("stewartd")
 
@@ -149,22 +150,63 @@ def try_realtime(priority: int, cpu: int | None) -> dict:
     return got
 
 
+def _ids(names, lookup, kind: str) -> set[int]:
+    """Numeric ids of configured user or group names (a number is taken as an id)."""
+    out = set()
+    for name in names:
+        if name.isdigit():
+            out.add(int(name))
+            continue
+        try:
+            out.add(lookup(name))
+        except KeyError:
+            raise ServerSetupError(f"daemon.permitted_{kind}s: unknown {kind} {name!r}") from None
+    return out
+
+
+@dataclass
+class Subscription:
+    decimation: int
+    end_cycle: int | None  # the first cycle no longer sent (None: until the client leaves)
+
+
 class Daemon:
     def __init__(self, rig, loop: ControlLoop, socket_path: str, clock: str = "realtime",
-                 priority: int = 80, cpu: int | None = None):
+                 config_text: str = ""):
+        import grp
+        import pwd
+
         self.rig = rig
         self.loop = loop
         self.clock = clock
+        self.config_text = config_text
         self.period_s = 1.0 / rig.loop.rate_hz
         self.stats = LoopStats(Histogram(), Histogram())
-        self.server = CommandServer(socket_path, self.handle)
-        self.priority, self.cpu = priority, cpu
+        d = rig.daemon
+        self.server = CommandServer(
+            socket_path, self.handle, mode=d.socket_mode_bits, group=d.socket_group,
+            permitted_uids=_ids(d.permitted_users, lambda n: pwd.getpwnam(n).pw_uid, "user"),
+            permitted_gids=_ids(d.permitted_groups, lambda n: grp.getgrnam(n).gr_gid, "group"),
+            on_internal_error=self._internal_error)
+        self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
         self._stop = False
         self._ready_sent = False
         self._run = None  # (scenario, t0 index, arrays) of a profile being run
         self.last_run: dict | None = None
         wd = os.environ.get("WATCHDOG_USEC")
         self._watchdog_every = max(1, int(int(wd) / 2e6 / self.period_s)) if wd else 0
+        # telemetry: one preallocated block, filled only while someone subscribes
+        self.tap = TelemetryTap(d.telemetry_block_cycles)
+        self.subscriptions: dict[int, Subscription] = {}
+        # log events: state changes, faults, a periodic summary (never one per cycle)
+        self._last_state = loop.state
+        self._last_fault = None
+        self._summary_every = max(1, int(round(d.summary_interval_s / self.period_s)))
+        self._last_compute_s = 0.0
+        self._last_lateness_s = 0.0
+
+    def _internal_error(self, cmd, exc, peer) -> None:
+        log.error("internal_error", cmd=cmd, error=f"{type(exc).__name__}: {exc}", uid=peer.uid)
 
     # -- commands from the socket ------------------------------------------------------------
 
@@ -181,6 +223,18 @@ class Daemon:
             if cmd == "faults":
                 return {"faults": [f.as_dict() for f in loop.supervisor.history],
                         "latched": loop.fault.as_dict() if loop.fault else None}
+            if cmd == "stats":
+                out = self.stats.as_dict()
+                if args.reset:
+                    self.stats = LoopStats(Histogram(), Histogram())
+                    log.info("stats_reset", uid=peer.uid)
+                return out
+            if cmd == "subscribe":
+                return self._subscribe(args, peer)
+            if cmd == "setpoint":
+                pose = list(args.pose[:3]) + [math.radians(a) for a in args.pose[3:]]
+                loop.setpoint(np.array(pose))
+                return {"state": loop.state.value}  # streamed: no log event per setpoint
             if cmd == "engage":
                 loop.engage()
             elif cmd == "park":
@@ -206,6 +260,42 @@ class Daemon:
             raise CommandRefused("rejected", str(err)) from None
         log.info("command_accepted", cmd=cmd, uid=peer.uid, state=loop.state.value)
         return {"state": loop.state.value}
+
+    def _subscribe(self, args, peer) -> dict:
+        if peer.client_id not in self.subscriptions and len(self.subscriptions) >= self.rig.daemon.max_subscribers:
+            raise CommandRefused("too_many_subscribers", f"{len(self.subscriptions)} telemetry "
+                                 f"subscriptions already (daemon.max_subscribers)")
+        try:
+            rows = stream_rows(self.tap.block_cycles, args.decimation)
+        except TelemetryValueError as err:
+            raise CommandRefused("bad_args", str(err), "args.decimation") from None
+        if not self.subscriptions:
+            self.tap.i = 0  # the first block holds only cycles from now on
+        now = self.tap.blocks * self.tap.block_cycles + self.tap.i  # cycles the tap has stored
+        end = None if args.duration_s is None else now + int(math.ceil(args.duration_s / self.period_s))
+        self.subscriptions[peer.client_id] = Subscription(args.decimation, end)
+        meta = {"rig": self.rig.rig.name, "rate_hz": self.rig.loop.rate_hz,
+                "decimation": args.decimation, "clock": self.clock,
+                "state_codes": {s.value: c for s, c in STATE_CODES.items()},
+                "fault_bits": list(FAULT_CODES)}
+        log.info("subscribed", uid=peer.uid, decimation=args.decimation, duration_s=args.duration_s)
+        return {"header": make_header(self.config_text, meta, tuple(FIELDS), rows)}
+
+    def _publish(self) -> None:
+        """A telemetry block is full: push it to each subscription (decimated), end those
+        whose time is up, forget those whose client left."""
+        first = (self.tap.blocks - 1) * self.tap.block_cycles  # cycle index of the block's start
+        frames: dict[int, dict | None] = {}
+        for cid, sub in list(self.subscriptions.items()):
+            if sub.end_cycle is not None and first >= sub.end_cycle:
+                self.server.push(cid, {"telemetry_end": {"reason": "duration"}})
+                del self.subscriptions[cid]
+                continue
+            if sub.decimation not in frames:
+                frames[sub.decimation] = self.tap.frame(sub.decimation)
+            frame = frames[sub.decimation]
+            if frame is not None and not self.server.push(cid, {"telemetry": frame}):
+                del self.subscriptions[cid]  # gone (or dropped for not reading)
 
     def _start_run(self, args) -> dict:
         """Run a scenario's profile (its plant overrides and faults are for SIL runs of
@@ -273,8 +363,27 @@ class Daemon:
     # -- the clock ------------------------------------------------------------------------------
 
     def _after_cycle(self) -> None:
+        loop = self.loop
+        if self.subscriptions:
+            y_sp = loop._y_sp if loop._y_sp is not None else loop.y_m
+            if self.tap.store(loop.t_s, STATE_CODES[loop.state], self._last_compute_s,
+                              self._last_lateness_s, loop.fault_mask, loop.pose_cmd, y_sp,
+                              loop.y_m, loop.y_dot, loop.pose_meas, loop.volts, loop.pressures_pa):
+                self._publish()
         if self._run is not None:
             self._record_run()
+        if loop.state is not self._last_state:
+            log.info("state", state=loop.state.value, previous=self._last_state.value, t_s=round(loop.t_s, 3))
+            self._last_state = loop.state
+        hist = loop.supervisor.history
+        if hist and hist[-1] is not self._last_fault:
+            f = hist[-1]
+            self._last_fault = f
+            log.warning("fault", code=f.code, reaction=f.reaction.name.lower(), message=f.message,
+                        t_s=round(f.time_s, 3), state=loop.state.value)
+        if self.stats.cycles % self._summary_every == 0:
+            log.info("summary", state=loop.state.value, clients=len(self.server.peers),
+                     subscriptions=len(self.subscriptions), **self.stats.as_dict())
         if not self._ready_sent and self.loop.state is State.STANDBY:
             self._ready_sent = True
             sd_notify("READY=1")
@@ -318,10 +427,12 @@ class Daemon:
                 st.compute.add(compute)
                 st.lateness.add(max(lateness, 0.0))
                 st.cycles += 1
+                self._last_compute_s, self._last_lateness_s = compute, lateness
                 if self.clock == "lockstep":
                     board.advance(self.period_s)
                     self.server.poll(0.0002)
                     self._after_cycle()
+                    st = self.stats  # a stats reset replaces it
                     continue
                 next_ns += period_ns
                 now = time.monotonic_ns()
@@ -331,6 +442,7 @@ class Daemon:
                 if hasattr(board, "advance"):
                     board.advance(self.period_s)  # the simulated rig runs in real time too
                 self._after_cycle()
+                st = self.stats  # a stats reset replaces it
                 now = time.monotonic_ns()
                 if now > next_ns:
                     skipped = (now - next_ns) // period_ns + 1

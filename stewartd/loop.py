@@ -32,7 +32,8 @@ from stewartd.channels import ChannelMap
 from stewartd.errors import StewartdError
 from stewartd.estimator import VelocityEstimator
 from stewartd.kinematics import inverse
-from stewartd.supervisor import Fault, Reaction, Supervisor, check_move, make_fault
+from stewartd.supervisor import (FAULT_CODES, CommandRejected, Fault, Reaction, Supervisor,
+                                 check_move, make_fault)
 from stewartd.trajectory import LegTrajectory, Profile, check_trajectory, sample, smoothstep
 
 if TYPE_CHECKING:
@@ -50,6 +51,7 @@ class State(str, Enum):
 
 
 STATE_CODES = {s: i for i, s in enumerate(State)}
+_FAULT_BITS = {code: i for i, code in enumerate(FAULT_CODES)}
 
 
 class CommandRefused(StewartdError, RuntimeError):
@@ -99,8 +101,7 @@ class ControlLoop:
     """The cycle and the states; ``cycle(t_s, lateness_s, missed_streak)`` once per period."""
 
     def __init__(self, rig: "RigConfig", board, controller, estimator: VelocityEstimator | None = None,
-                 supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
-                 watch_host: bool = False):
+                 supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20):
         self.rig = rig
         self.board = board
         self.controller = controller
@@ -122,6 +123,7 @@ class ControlLoop:
         self.pose_cmd = self.settled.copy()
         self.pose_meas = self.settled.copy()
         self.y_m = np.zeros(6)
+        self.y_dot = np.zeros(6)
         self.pressures_pa = np.zeros(14)
         self.volts = np.zeros(6)
         self.dump_open = False
@@ -129,8 +131,10 @@ class ControlLoop:
         self.t_s = 0.0
         self._zero = np.zeros(6)
         self._fk_guess = self.settled.copy()
-        self.watch_host = watch_host  # the daemon fades to neutral when the host goes quiet
+        self.streaming = False  # a host streams setpoints: it is watched (fade when it goes quiet)
         self._parked_in_fault = False
+        self._y_stream = np.zeros(6)
+        self._max_setpoint_jump_m = rig.supervisor.max_setpoint_jump_m
 
     # -- commands --------------------------------------------------------------------------
 
@@ -205,14 +209,25 @@ class ControlLoop:
             raise CommandRefused(self.state, "reset clears FAULT or ESTOP")
         if self.fault is not None and self.fault.reaction >= Reaction.STOP and self._cause_present():
             raise CommandRefused(self.state, f"the cause is still there: {self.fault.message}")
+        regulating = (self.state is State.FAULT and self.fault is not None
+                      and self.fault.reaction < Reaction.STOP and not self._parked_in_fault)
+        if regulating and self._traj is not None:
+            raise CommandRefused(self.state, "the platform is still on its way after the fault "
+                                 "(fading or parking); reset when it has arrived")
         self.fault = None
         self.dump_open = False
         self._traj = None
-        self._hold_y = None
         self._parked_in_fault = False
         self._good = 0
+        self.streaming = False
         self.supervisor.reset_timers()
-        self.state = State.OFF  # back to STANDBY after good cycles
+        if regulating:
+            # held (or faded to neutral) under control all along: keep holding, engaged
+            self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
+            self.state = State.ENGAGED
+        else:
+            self._hold_y = None
+            self.state = State.OFF  # valves null; back to STANDBY after good cycles
 
     def move(self, pose, duration_s: float) -> None:
         if self.state is not State.ENGAGED or self._traj is not None:
@@ -222,6 +237,31 @@ class ControlLoop:
         check_move(self.rig, pose)
         self._segment(MoveProfile(self._current_pose_cmd(), pose, duration_s), State.ENGAGED)
         self._hold_y = None
+        self.streaming = False
+        self.supervisor.host_seen()
+
+    def setpoint(self, pose) -> None:
+        """A streamed host setpoint (motion cueing at the host's rate): the platform follows it,
+        rate limited in leg space by the supervisor. From the first one the host is watched: if
+        it falls silent for ``supervisor.host_timeout_s`` the platform fades to neutral (fault
+        ``host_timeout``), it never holds the last command. A setpoint that leaves the
+        workspace, or moves a leg more than ``supervisor.max_setpoint_jump_m`` from the last
+        one, is refused and changes nothing."""
+        if self.state is not State.ENGAGED or self._traj is not None:
+            raise CommandRefused(self.state, "setpoints need ENGAGED and no move or profile running")
+        check_move(self.rig, pose)
+        y = self.rig.solver.inverse(pose)
+        ref = self._hold_y if self._hold_y is not None else self.y_m
+        jump = float(np.abs(y - ref).max())
+        if jump > self._max_setpoint_jump_m:
+            raise CommandRejected(f"setpoint refused: it moves a leg {jump * 1e3:.1f} mm at once "
+                                  f"(limit {self._max_setpoint_jump_m * 1e3:.1f} mm); stream "
+                                  "smaller steps or use move")
+        self._y_stream[:] = y
+        self._hold_y = self._y_stream
+        self.pose_cmd[:] = pose
+        if not self.streaming:
+            self.streaming = True
         self.supervisor.host_seen()
 
     def run(self, profile: Profile) -> LegTrajectory:
@@ -233,6 +273,7 @@ class ControlLoop:
             raise CommandRefused(self.state, "the profile must start at the commanded pose (neutral)")
         self._segment(profile, State.ENGAGED)
         self._hold_y = None
+        self.streaming = False
         self.supervisor.host_seen()
         return self._traj
 
@@ -257,6 +298,7 @@ class ControlLoop:
         elif fault.reaction == Reaction.STOP:
             self._traj = None
         elif fault.code == "host_timeout":
+            self.streaming = False
             a = self._current_pose_cmd()
             self._segment_safe(MoveProfile(a, self.neutral, self.transfer_time_s(a, self.neutral)), State.FAULT)
         elif fault.reaction == Reaction.PARK or fault.reaction == Reaction.HOLD:
@@ -281,6 +323,7 @@ class ControlLoop:
         self.y_m[:] = y
         self.pressures_pa[:] = self.channels.pressures_pa(v)
         yd = self.estimator.update(y)
+        self.y_dot[:] = yd
         fk = self.rig.solver.solve_forward(y, self._fk_guess)
         if fk.converged:
             self.pose_meas[:] = fk.pose
@@ -316,7 +359,8 @@ class ControlLoop:
             self.t_s, v, y, yd, self.pressures_pa, self.pose_meas if fk.converged else None,
             fk.converged, fk.reason, self.pose_cmd if moving else None,
             self.controller.saturated,
-            missed_streak, moving, watch_host=self.watch_host and self.state is State.ENGAGED,
+            missed_streak, moving,
+            watch_host=self.streaming and self.state is State.ENGAGED and self._traj is None,
             y_cmd=self._y_sp if controlling else None)
         if fault is not None and self.state not in (State.FAULT, State.ESTOP):
             self._latch(fault)
@@ -342,10 +386,15 @@ class ControlLoop:
         self.cycles += 1
         return CycleOutput(self.volts, self.dump_open)
 
+    @property
+    def fault_mask(self) -> int:
+        """The latched fault as a bit (its index in FAULT_CODES) for telemetry; 0 when none."""
+        return 1 << _FAULT_BITS[self.fault.code] if self.fault is not None else 0
+
     def status(self) -> dict:
         return {"state": self.state.value, "time_s": self.t_s, "pose": self.pose_meas.tolist(),
                 "pose_cmd": self.pose_cmd.tolist(), "leg_lengths_m": self.y_m.tolist(),
                 "pressures_pa": self.pressures_pa.tolist(), "valve_v": self.volts.tolist(),
-                "dump_open": self.dump_open, "busy": self.busy,
+                "dump_open": self.dump_open, "busy": self.busy, "streaming": self.streaming,
                 "faults": [self.fault.as_dict()] if self.fault else [],
                 "fault_history": [f.as_dict() for f in self.supervisor.history[-20:]]}

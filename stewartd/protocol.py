@@ -382,18 +382,37 @@ class Faults(Command):
 
 
 class Subscribe(Command):
-    """Telemetry pushed to this connection: every ``decimation``-th loop cycle for
-    ``duration_s``."""
+    """Telemetry pushed to this connection: every ``decimation``-th loop cycle, for
+    ``duration_s`` (absent: until the connection closes). The reply is the recording header
+    (config text and hash, fields, rows per frame); then come pushes ``{"telemetry": frame}``
+    (a recording's data frame) and, when the subscription ends, ``{"telemetry_end": {"reason"}}``.
+    """
 
     moves: ClassVar[bool] = False
-    decimation: Annotated[int, Field(strict=True, ge=1)]
-    duration_s: PositiveSeconds
+    decimation: Annotated[int, Field(strict=True, ge=1, le=1_000_000)] = 1
+    duration_s: PositiveSeconds | None = None
+
+
+class Setpoint(Command):
+    """A host's streamed setpoint ``pose`` ([surge_m, sway_m, heave_m, roll_deg, pitch_deg,
+    yaw_deg]): followed at once, rate limited in leg space. A host that streams is watched:
+    silent for the supervisor's host timeout, the platform fades to neutral."""
+
+    pose: Pose
+
+
+class Stats(Command):
+    """The loop statistics; ``reset`` starts them again (for a measurement window)."""
+
+    moves: ClassVar[bool] = False
+    reset: Annotated[bool, Field(strict=True)] = False
 
 
 #: Command name -> its argument model.
 COMMANDS: dict[str, type[Command]] = {
     "status": Status, "engage": Engage, "park": Park, "stop": Stop, "estop": Estop,
     "reset": Reset, "move": Move, "run": Run, "faults": Faults, "subscribe": Subscribe,
+    "setpoint": Setpoint, "stats": Stats,
 }
 
 

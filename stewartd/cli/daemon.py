@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from stewartd.errors import ConfigError
 
@@ -109,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         faults = [parse_sil_fault(f) for f in args.sil_fault]
         loop = build(rig, args.backend, args.seed, faults)
-        daemon = Daemon(rig, loop, args.socket, clock=args.clock)
+        config_text = Path(args.config).read_text(encoding="utf-8")
+        daemon = Daemon(rig, loop, args.socket, clock=args.clock, config_text=config_text)
     except (OSError, ValueError) as err:
         print(f"stewartd: cannot start: {err}", file=sys.stderr)
         return 1

@@ -1,8 +1,9 @@
 """stewartctl: the operator's command-line tool.
 
-Offline: ``config check``, ``design``, ``sim``. Against a running daemon (``--socket PATH``,
-default /run/stewartd/stewartd.sock): ``status``, ``engage``, ``park``, ``stop``, ``estop``,
-``reset``, ``move``, ``faults``. Exit status 1 on any failure, with a message saying whether
+Offline: ``config check``, ``design``, ``sim``, ``export``. Against a running daemon
+(``--socket PATH``, default /run/stewartd/stewartd.sock): ``status``, ``engage``, ``park``,
+``stop``, ``estop``, ``reset``, ``move``, ``run``, ``setpoint``, ``wait``, ``faults``,
+``stats``, ``watch``, ``record``. Exit status 1 on any failure, with a message saying whether
 the daemon is not running, refused (and why), or the user lacks permission.
 """
 
@@ -168,23 +169,35 @@ def format_sim(s: dict) -> str:
 DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
 
 
+def _report(args: argparse.Namespace, cmd: str, err: Exception) -> None:
+    """One operator's message for a failure to talk to the daemon."""
+    from stewartd.protocol import (DaemonDisconnected, DaemonNotRunning, DaemonPermissionDenied,
+                                   DaemonRefused, DaemonTimeout)
+
+    if isinstance(err, DaemonNotRunning):
+        text = str(err)
+    elif isinstance(err, DaemonPermissionDenied):
+        text = f"permission denied: {err} (is your user in the daemon's group?)"
+    elif isinstance(err, DaemonRefused):
+        text = f"{cmd} refused: {err}"
+    elif isinstance(err, DaemonTimeout):
+        text = f"no answer from the daemon: {err}"
+    elif isinstance(err, DaemonDisconnected):
+        text = f"the daemon closed the connection during {cmd}: {err}"
+    else:
+        text = f"cannot talk to the daemon at {args.socket}: {err}"
+    print(f"stewartctl: {text}", file=sys.stderr)
+
+
 def _daemon(args: argparse.Namespace, cmd: str, cmd_args: dict | None = None):
-    from stewartd.protocol import (DaemonNotRunning, DaemonPermissionDenied, DaemonRefused,
-                                   DaemonTimeout, call)
+    from stewartd.protocol import call
 
     try:
         return call(args.socket, cmd, cmd_args, timeout_s=args.timeout)
-    except DaemonNotRunning as err:
-        print(f"stewartctl: {err}", file=sys.stderr)
-    except DaemonPermissionDenied as err:
-        print(f"stewartctl: permission denied: {err} (is your user in the daemon's group?)",
-              file=sys.stderr)
-    except DaemonRefused as err:
-        print(f"stewartctl: {cmd} refused: {err}", file=sys.stderr)
-    except DaemonTimeout as err:
-        print(f"stewartctl: no answer from the daemon: {err}", file=sys.stderr)
-    except OSError as err:
-        print(f"stewartctl: cannot talk to the daemon at {args.socket}: {err}", file=sys.stderr)
+    except OSError as err:  # every Daemon* error is an OSError or a RuntimeError
+        _report(args, cmd, err)
+    except RuntimeError as err:
+        _report(args, cmd, err)
     return None
 
 
@@ -273,6 +286,217 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _setpoint(args: argparse.Namespace) -> int:
+    r = _daemon(args, "setpoint", {"pose": [args.surge_m, args.sway_m, args.heave_m, args.roll_deg,
+                                            args.pitch_deg, args.yaw_deg]})
+    if r is None:
+        return 1
+    print(f"setpoint: state {r['state']} (the daemon now watches this host: without another "
+          f"setpoint within the host timeout it fades to neutral)")
+    return 0
+
+
+def _wait(args: argparse.Namespace) -> int:
+    """Poll the state until it is one of the wanted ones; a fault or estop on the way ends the
+    wait with a failure (unless that is what was asked for)."""
+    import time
+
+    wanted = {w.strip().upper() for w in args.states.split(",")}
+    t_end = time.monotonic() + args.timeout_s
+    st = None
+    while True:
+        st = _daemon(args, "status")
+        if st is None:
+            return 1
+        if st["state"] in wanted:
+            print(f"wait: state {st['state']}")
+            return 0
+        if st["state"] in ("FAULT", "ESTOP"):
+            why = f": {st['faults'][0]['code']}: {st['faults'][0]['message']}" if st["faults"] else ""
+            print(f"stewartctl: wait for {args.states}: the daemon is in {st['state']}{why}", file=sys.stderr)
+            return 1
+        if time.monotonic() > t_end:
+            print(f"stewartctl: wait for {args.states}: still {st['state']} after {args.timeout_s:g} s",
+                  file=sys.stderr)
+            return 1
+        time.sleep(0.1)
+
+
+def _stats(args: argparse.Namespace) -> int:
+    r = _daemon(args, "stats", {"reset": args.reset})
+    if r is None:
+        return 1
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return 0
+    n = max(r["cycles"], 1)
+    print(f"cycles   {r['cycles']}, missed deadlines {r['missed_deadlines']} "
+          f"({100 * r['missed_deadlines'] / n:.3f} %), longest overrun streak {r['longest_overrun_streak']}")
+    for what in ("compute", "lateness"):
+        print(f"{what:8s} p50 {r[what + '_p50_s'] * 1e6:.0f} us, p99 {r[what + '_p99_s'] * 1e6:.0f} us, "
+              f"max {r[what + '_max_s'] * 1e6:.0f} us")
+    if args.reset:
+        print("statistics reset")
+    return 0
+
+
+def _subscribe(args: argparse.Namespace, decimation: int, duration_s: float | None):
+    """(connection, header) of a telemetry subscription, or None after reporting why not."""
+    from stewartd.protocol import Connection
+
+    try:
+        conn = Connection(args.socket, args.timeout)
+    except (OSError, RuntimeError) as err:
+        _report(args, "subscribe", err)
+        return None
+    try:
+        header = conn.request("subscribe", {"decimation": decimation, "duration_s": duration_s})["header"]
+    except (OSError, RuntimeError) as err:
+        conn.close()
+        _report(args, "subscribe", err)
+        return None
+    return conn, header
+
+
+def _push_timeout(header: dict) -> float:
+    meta = header["meta"]
+    return max(5.0, 4.0 * header["frame_cycles"] * meta["decimation"] / meta["rate_hz"])
+
+
+def _record(args: argparse.Namespace) -> int:
+    """Record every cycle (or every --decimation-th) for --duration seconds to FILE."""
+    from stewartd.protocol import DaemonDisconnected, DaemonTimeout
+    from stewartd.telemetry import StreamWriter, TelemetryError
+
+    got = _subscribe(args, args.decimation, args.duration)
+    if got is None:
+        return 1
+    conn, header = got
+    rate = header["meta"]["rate_hz"] / args.decimation
+    try:
+        writer = StreamWriter(args.file, header)
+    except (OSError, TelemetryError) as err:
+        conn.close()
+        print(f"stewartctl: record: cannot write {args.file}: {err}", file=sys.stderr)
+        return 1
+    ok = True
+    with conn, writer:
+        while True:
+            try:
+                msg = conn.next_push(_push_timeout(header))
+            except (DaemonDisconnected, DaemonTimeout) as err:
+                print(f"\nstewartctl: record: the stream stopped early ({err}); {args.file} keeps "
+                      f"the {writer.cycles} samples that arrived", file=sys.stderr)
+                ok = False
+                break
+            if "telemetry_end" in msg:
+                break
+            if "telemetry" in msg:
+                try:
+                    writer.write(msg["telemetry"])
+                except TelemetryError as err:
+                    print(f"\nstewartctl: record: bad telemetry from the daemon: {err}", file=sys.stderr)
+                    ok = False
+                    break
+                if sys.stderr.isatty():
+                    sys.stderr.write(f"\rrecording {writer.cycles / rate:6.1f}/{args.duration:g} s")
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")
+    print(f"record: {writer.cycles} samples ({writer.cycles / rate:.2f} s at {rate:g} Hz) in {args.file}")
+    return 0 if ok else 1
+
+
+def format_watch(header: dict, row: dict) -> str:
+    """The live view of one telemetry sample (``row``: field -> 1-D array)."""
+    import math
+
+    meta = header["meta"]
+    states = {code: name for name, code in meta["state_codes"].items()}
+    bits = int(row["faults"][0])
+    faults = [code for i, code in enumerate(meta["fault_bits"]) if bits >> i & 1]
+    pc, pm = row["pose_cmd"], row["pose_est"]
+
+    def pose(p):
+        return (f"{p[0] * 1e3:+7.1f} {p[1] * 1e3:+7.1f} {p[2] * 1e3:+7.1f} mm  "
+                f"{math.degrees(p[3]):+6.2f} {math.degrees(p[4]):+6.2f} {math.degrees(p[5]):+6.2f} deg")
+    pr = row["pressures_pa"]
+    lines = [
+        f"{meta['rig']}  t {row['t_s'][0]:9.3f} s  state {states.get(int(row['state'][0]), '?')}"
+        + (f"  FAULT {', '.join(faults)}" if faults else ""),
+        "             surge    sway   heave        roll  pitch    yaw",
+        f"command  {pose(pc)}",
+        f"measured {pose(pm)}",
+        "legs     " + " ".join(f"{y:.4f}" for y in row["y_m"]) + " m",
+        "speed    " + " ".join(f"{v:+.3f}" for v in row["y_dot_est"]) + " m/s",
+        "valves   " + " ".join(f"{v:+.2f}" for v in row["valve_v"]) + " V",
+        f"supply   {pr[12] / 1e5:6.1f} bar   A/B " + " ".join(
+            f"{pr[2 * i] / 1e5:.0f}/{pr[2 * i + 1] / 1e5:.0f}" for i in range(6)) + " bar",
+        f"cycle    compute {row['compute_s'][0] * 1e6:5.0f} us  lateness {row['lateness_s'][0] * 1e6:5.0f} us",
+    ]
+    return "\n".join(lines)
+
+
+def _last_row(header: dict, frame: dict) -> dict:
+    import numpy as np
+
+    out = {}
+    n = frame["n"]
+    for name, width, dt in header["fields"]:
+        a = np.frombuffer(frame["data"][name], dtype=np.dtype(dt).newbyteorder("<")).reshape(n, width)
+        out[name] = a[-1]
+    return out
+
+
+def _watch(args: argparse.Namespace) -> int:
+    """A live view of the daemon from its telemetry, refreshed about ten times a second."""
+    from stewartd.protocol import DaemonDisconnected, DaemonTimeout
+
+    got = _subscribe(args, args.decimation, args.duration)
+    if got is None:
+        return 1
+    conn, header = got
+    tty = sys.stdout.isatty()
+    shown = 0
+    try:
+        with conn:
+            while args.count is None or shown < args.count:
+                msg = conn.next_push(_push_timeout(header))
+                if "telemetry_end" in msg:
+                    break
+                if "telemetry" not in msg:
+                    continue
+                view = format_watch(header, _last_row(header, msg["telemetry"]))
+                print(("\x1b[H\x1b[J" + view) if tty else view + "\n", flush=True)
+                shown += 1
+    except KeyboardInterrupt:
+        return 0
+    except (DaemonDisconnected, DaemonTimeout) as err:
+        _report(args, "watch", err)
+        return 1
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from stewartd.telemetry import TelemetryError, export_csv, plot_recording, read_recording
+
+    if not args.csv and not args.plot:
+        print("stewartctl: export: say --csv OUT.csv and/or --plot OUT.png", file=sys.stderr)
+        return 2
+    try:
+        rec = read_recording(args.file)
+        if args.csv:
+            export_csv(rec, args.csv)
+        if args.plot:
+            plot_recording(rec, args.plot)
+    except (OSError, TelemetryError) as err:
+        print(f"stewartctl: export: {err}", file=sys.stderr)
+        return 1
+    print(f"export: {len(rec)} samples of {rec.meta.get('rig', '?')}"
+          + (" (the file ends inside a frame: a cut recording)" if rec.truncated else "")
+          + "".join(f" -> {p}" for p in (args.csv, args.plot) if p))
+    return 0
+
+
 def _faults(args: argparse.Namespace) -> int:
     r, done = _query(args, "faults")
     if done:
@@ -307,6 +531,34 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("profile")
     run.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     run.set_defaults(func=_run)
+    setpoint = sub.add_parser("setpoint", help="send one streamed host setpoint (m and deg); the host "
+                              "is then watched and silence fades to neutral")
+    for axis in ("surge_m", "sway_m", "heave_m", "roll_deg", "pitch_deg", "yaw_deg"):
+        setpoint.add_argument(axis, type=float)
+    setpoint.set_defaults(func=_setpoint)
+    wait = sub.add_parser("wait", help="wait until the state is one of STATES (comma-separated)")
+    wait.add_argument("states", metavar="STATES", help="e.g. STANDBY or ENGAGED,STANDBY")
+    wait.add_argument("--timeout", dest="timeout_s", type=float, default=120.0, help="seconds (default 120)")
+    wait.set_defaults(func=_wait)
+    stats = sub.add_parser("stats", help="loop statistics (compute time, lateness, missed deadlines)")
+    stats.add_argument("--reset", action="store_true", help="start the statistics again")
+    stats.add_argument("--json", action="store_true")
+    stats.set_defaults(func=_stats)
+    watch = sub.add_parser("watch", help="live view of commands, measurements, valves and timing")
+    watch.add_argument("--decimation", type=int, default=100, help="every N-th cycle (default 100: 10 Hz at 1 kHz)")
+    watch.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
+    watch.add_argument("--count", type=int, help="stop after this many updates")
+    watch.set_defaults(func=_watch)
+    record = sub.add_parser("record", help="record every cycle to a telemetry file")
+    record.add_argument("file", metavar="FILE")
+    record.add_argument("--duration", type=float, required=True, help="seconds")
+    record.add_argument("--decimation", type=int, default=1, help="every N-th cycle (default 1: all)")
+    record.set_defaults(func=_record)
+    export = sub.add_parser("export", help="a telemetry recording to CSV and/or a PNG plot")
+    export.add_argument("file", metavar="FILE")
+    export.add_argument("--csv", metavar="OUT.csv")
+    export.add_argument("--plot", metavar="OUT.png")
+    export.set_defaults(func=_export)
     faults = sub.add_parser("faults", help="fault history")
     faults.add_argument("--json", action="store_true")
     faults.set_defaults(func=_faults)

@@ -223,7 +223,25 @@ BAD_CASES = [
                  "payload.inertia_kg_m2", "too few values", True, id="list-too-short"),
     pytest.param(lambda d: _set(d, "payload.inertia_kg_m2", [1.0, 2.0, 3.0, 4.0]),
                  "payload.inertia_kg_m2", None, True, id="list-too-long"),
+    pytest.param(lambda d: _set(d, "daemon.socket_mode", "0668"),
+                 "daemon.socket_mode", None, False, id="socket-mode-not-octal"),
+    pytest.param(lambda d: _set(d, "daemon.socket_mode", 660),
+                 "daemon.socket_mode", None, False, id="socket-mode-number"),
+    pytest.param(lambda d: _set(d, "daemon.permitted_groups", "motionlab"),
+                 "daemon.permitted_groups", None, True, id="groups-not-a-list"),
+    pytest.param(lambda d: _set(d, "loop.rt_priority", 120),
+                 "loop.rt_priority", None, False, id="rt-priority-too-high"),
+    pytest.param(lambda d: _set(d, "daemon.telemetry_block_cycles", 0),
+                 "daemon.telemetry_block_cycles", None, False, id="zero-telemetry-block"),
 ]
+
+
+def test_daemon_section_is_optional_with_safe_defaults(tmp_path):
+    data = motion_bed_data()
+    del data["daemon"]
+    rig = parse_rig(data, "test")
+    assert rig.daemon.socket_mode_bits == 0o660 and rig.daemon.permitted_users == ()
+    assert load_rig(MOTION_BED).daemon.socket_mode_bits == 0o660
 
 
 @pytest.mark.parametrize("mutate, key, reason_part, prefix", BAD_CASES)

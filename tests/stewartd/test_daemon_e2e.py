@@ -194,3 +194,62 @@ def test_stalled_and_flooding_clients_do_not_stop_the_realtime_loop(tmp_path):
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=30)
     assert proc.returncode == 0
+
+
+def test_a_silent_streaming_host_fades_to_neutral(daemon):
+    """Host commands stopping: the platform fades to neutral under control, never holding the
+    host's last command, and a reset resumes engaged at neutral."""
+    from stewartd.protocol import Connection
+
+    proc, sock = daemon
+    assert ctl(sock, "engage").returncode == 0
+    wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 90)
+    with Connection(str(sock)) as conn:  # a host streams a 25 mm heave, 0.5 mm a setpoint
+        for k in range(1, 51):
+            assert conn.request("setpoint", {"pose": [0, 0, 0.0005 * k, 0, 0, 0]})["state"] == "ENGAGED"
+        st = conn.request("status")
+        assert st["streaming"] and st["state"] == "ENGAGED"
+        # a setpoint that jumps is refused and changes nothing
+        from stewartd.protocol import DaemonRefused
+
+        with pytest.raises(DaemonRefused, match="moves a leg"):
+            conn.request("setpoint", {"pose": [0, 0, 0.08, 0, 0, 0]})
+    # the host went quiet: within the (simulated) host timeout plus the fade, back at neutral
+    st = wait_for(sock, lambda st: st["state"] == "FAULT", 60)
+    assert st["faults"][0]["code"] == "host_timeout" and st["faults"][0]["reaction"] == "hold"
+    assert st["valve_v"] != [0.0] * 6 or st["busy"]  # under control, not valves at null
+    st = wait_for(sock, lambda st: not st["busy"], 60)
+    assert max(abs(x) for x in st["pose"]) < 0.003 and not st["streaming"]
+    rec_faults = json.loads(ctl(sock, "faults", "--json").stdout)
+    assert [f["code"] for f in rec_faults["faults"]] == ["host_timeout"]
+    assert ctl(sock, "reset").returncode == 0
+    st = wait_for(sock, lambda st: st["state"] == "ENGAGED", 10)
+    assert st["faults"] == [] and max(abs(x) for x in st["pose"]) < 0.003
+
+
+def test_record_watch_and_export(daemon, tmp_path):
+    from stewartd.telemetry import read_recording
+
+    proc, sock = daemon
+    out = tmp_path / "standby.tlm"
+    p = ctl(sock, "record", str(out), "--duration", "1.5", timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "1500 samples" in p.stdout
+    rec = read_recording(out)
+    # every cycle, in order, 1 ms apart, with the daemon's own config text and its hash
+    assert len(rec) == 1500 and not rec.truncated
+    t = rec.arrays["t_s"][:, 0]
+    assert abs((t[1:] - t[:-1]) - 1e-3).max() < 1e-9
+    text = (REPO_ROOT / "config" / "motion-bed.toml").read_text()
+    assert rec.config_toml == text and rec.meta["rig"] == "motion-bed"
+    assert set(rec.arrays["state"][:, 0]) == {rec.meta["state_codes"]["STANDBY"]}
+    assert (rec.arrays["valve_v"] == 0).all()  # STANDBY: valves at null, every cycle
+    assert abs(rec.arrays["y_m"] - rec.arrays["y_m"][0]).max() < 0.002
+    p = ctl(sock, "watch", "--count", "2")
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.count("state STANDBY") == 2 and "supply" in p.stdout
+    p = ctl(sock, "record", str(tmp_path / "x.tlm"), "--duration", "1", "--decimation", "7")
+    assert p.returncode == 1 and "decimation 7" in p.stderr
+    csv = tmp_path / "standby.csv"
+    p = ctl(sock, "export", str(out), "--csv", str(csv))
+    assert p.returncode == 0 and len(csv.read_text().splitlines()) == 1501

@@ -126,3 +126,46 @@ def test_illegal_commands_name_the_state(motion_bed):
             cmd()
     with pytest.raises(CommandRefused, match="ENGAGED"):
         loop.move(np.zeros(6), 1.0)
+
+
+def test_streamed_setpoints_are_followed_then_a_silent_host_fades_to_neutral(motion_bed):
+    loop, board = engaged(motion_bed)
+    timeout = motion_bed.supervisor.host_timeout_s
+    # a host streams a 20 mm heave ramp at 100 Hz over 1 s, then falls silent
+    for k in range(1, 101):
+        loop.setpoint(np.array([0, 0, 0.02 * k / 100, 0, 0, 0]))
+        run(loop, board, 0.01)
+    run(loop, board, 0.3)
+    assert loop.streaming and loop.state is State.ENGAGED
+    assert abs(loop.pose_meas[2] - 0.02) < 0.002  # followed (tolerance: a few LVDT steps + lag)
+    # silent for less than the timeout: it holds; past the timeout: a fault and the fade
+    run(loop, board, timeout - 0.3 - 0.1)
+    assert loop.state is State.ENGAGED
+    trace = run(loop, board, 0.3, record=lambda lp, b: (lp.state, lp.pose_meas[2]))
+    assert loop.state is State.FAULT and loop.fault.code == "host_timeout"
+    assert not loop.streaming
+    # the fade: back to neutral, smoothly, under control (valves not null), never a hold of 20 mm
+    run(loop, board, loop.transfer_time_s(np.array([0, 0, 0.02, 0, 0, 0]), np.zeros(6)) + 0.5)
+    assert loop.state is State.FAULT and loop._traj is None
+    assert abs(loop.pose_meas[2]) < 0.002
+    assert max(abs(np.diff([z for _, z in trace]))) < 0.2 * DT * 1.5  # no jump (leg speed bound)
+    # reset after the fade: engaged again, holding neutral, the host no longer watched
+    loop.reset()
+    assert loop.state is State.ENGAGED and not loop.streaming
+    run(loop, board, timeout + 0.5)
+    assert loop.state is State.ENGAGED and abs(loop.pose_meas[2]) < 0.002
+
+
+def test_setpoint_refusals_change_nothing(motion_bed):
+    loop, board = engaged(motion_bed)
+    with pytest.raises(CommandRejected, match="moves a leg"):
+        loop.setpoint(np.array([0, 0, 0.05, 0, 0, 0]))  # 50 mm at once
+    with pytest.raises(CommandRejected, match="pose refused"):
+        loop.setpoint(np.array([0.5, 0, 0, 0, 0, 0]))  # outside the workspace
+    assert not loop.streaming and np.allclose(loop.pose_cmd, 0)
+    loop.move(np.array([0, 0, 0.03, 0, 0, 0]), 2.0)
+    with pytest.raises(CommandRefused, match="no move or profile running"):
+        loop.setpoint(np.array([0, 0, 0.001, 0, 0, 0]))
+    # without a streaming host, silence is no fault: the loop holds a move's end for ever
+    run(loop, board, 2.0 + motion_bed.supervisor.host_timeout_s + 0.5)
+    assert loop.state is State.ENGAGED and abs(loop.pose_meas[2] - 0.03) < 0.002

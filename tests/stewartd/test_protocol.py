@@ -32,7 +32,7 @@ from stewartd.protocol import (COMMANDS, BadFrame, CommandRefused, CommandServer
                                DaemonTimeout, FrameDecoder, FrameTooLarge, Peer, RequestError,
                                ServerSetupError, SocketInUse, call, encode_frame, parse_request)
 
-MOVES = {"engage", "park", "move", "run", "reset"}
+MOVES = {"engage", "park", "move", "run", "reset", "setpoint"}
 POSE = [0.01, -0.02, 0.05, 1.0, -2.0, 3.0]
 
 
@@ -237,7 +237,12 @@ def test_the_registry_and_which_commands_move():
      "bad_args", "args.decimation"),
     ({"id": 1, "cmd": "subscribe", "args": {"decimation": 2.0, "duration_s": 1.0}},
      "bad_args", "args.decimation"),
-    ({"id": 1, "cmd": "subscribe", "args": {"decimation": 2}}, "bad_args", "args.duration_s"),
+    ({"id": 1, "cmd": "subscribe", "args": {"decimation": 2, "duration_s": 0}}, "bad_args",
+     "args.duration_s"),
+    ({"id": 1, "cmd": "setpoint", "args": {"pose": [0, 0, 0, 0, 0]}}, "bad_args", "args.pose"),
+    ({"id": 1, "cmd": "setpoint", "args": {"pose": [0, 0, 0, 0, 0, math.inf]}}, "bad_args",
+     "args.pose.5"),
+    ({"id": 1, "cmd": "stats", "args": {"reset": 1}}, "bad_args", "args.reset"),
     ({"id": 1, "cmd": "stop", "extra": 1}, "bad_request", "extra"),
     ({"id": 1, "cmd": 3}, "bad_request", "cmd"),
     ({"id": 1}, "bad_request", "cmd"),
@@ -283,6 +288,8 @@ def test_every_command_round_trips(path, serve):
         "run": ({"scenario": "paper-angular", "duration_s": 10},
                 {"scenario": "paper-angular", "duration_s": 10.0}),
         "subscribe": ({"decimation": 10, "duration_s": 1.0}, {"decimation": 10, "duration_s": 1.0}),
+        "setpoint": ({"pose": POSE}, {"pose": POSE}),
+        "stats": ({"reset": True}, {"reset": True}),
     }
     assert set(cases) == set(COMMANDS)
     for cmd, (args, expected) in cases.items():
@@ -525,7 +532,7 @@ def test_moving_commands_need_permission_and_safety_commands_never_do(path, serv
     serve(handler=lambda cmd, args, peer: calls.append(cmd) or {}, permitted_uids=set(),
           allow_own_uid=False, allow_root=False)
     args = {"move": {"pose": POSE, "duration_s": 1.0}, "run": {"scenario": "paper-angular"},
-            "subscribe": {"decimation": 1, "duration_s": 1.0}}
+            "subscribe": {"decimation": 1, "duration_s": 1.0}, "setpoint": {"pose": POSE}}
     for cmd in sorted(COMMANDS):
         if cmd in MOVES:
             with pytest.raises(DaemonPermissionDenied) as info:

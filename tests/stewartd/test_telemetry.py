@@ -492,3 +492,39 @@ def test_plot_recording_needs_something_to_plot(tmp_path):
     Recorder(tmp_path / "e.stl", CONFIG, {}).close()
     with pytest.raises(TelemetryValueError, match="no cycles"):
         plot_recording(tmp_path / "e.stl", tmp_path / "e.png")
+
+
+def test_the_daemon_tap_streams_frames_a_recording_reads_back(tmp_path):
+    """TelemetryTap blocks, decimated, through StreamWriter, read back by read_recording:
+    the same rows, in order (what `stewartctl record` does with the daemon's pushes)."""
+    from stewartd.telemetry import FIELDS, StreamWriter, TelemetryTap, make_header, stream_rows
+
+    block = 10
+    tap = TelemetryTap(block)
+    for decimation, rows in ((1, 10), (2, 5), (5, 2), (10, 1), (30, 1)):
+        assert stream_rows(block, decimation) == rows
+    with pytest.raises(TelemetryValueError, match="decimation 3"):
+        stream_rows(block, 3)
+    with pytest.raises(TelemetryValueError, match="decimation 15"):
+        stream_rows(block, 15)
+    header2 = make_header("rate = 1\n", {"rig": "t"}, tuple(FIELDS), stream_rows(block, 2))
+    header30 = make_header("rate = 1\n", {"rig": "t"}, tuple(FIELDS), stream_rows(block, 30))
+    w2, w30 = StreamWriter(tmp_path / "d2.tlm", header2), StreamWriter(tmp_path / "d30.tlm", header30)
+    z6 = np.zeros(6)
+    for k in range(95):
+        full = tap.store(k * 1e-3, 3, 1e-4, 2e-5, 0, z6 + k, z6, z6, z6, z6, np.zeros(6), np.zeros(14))
+        assert full == ((k + 1) % block == 0)
+        if full:
+            w2.write(tap.frame(2))
+            f = tap.frame(30)
+            if f is not None:
+                w30.write(f)
+    w2.close()
+    w30.close()
+    r2, r30 = read_recording(tmp_path / "d2.tlm"), read_recording(tmp_path / "d30.tlm")
+    np.testing.assert_allclose(r2.arrays["t_s"][:, 0], np.arange(0, 90, 2) * 1e-3)
+    np.testing.assert_allclose(r2.arrays["pose_cmd"][:, 0], np.arange(0, 90, 2))
+    np.testing.assert_allclose(r30.arrays["t_s"][:, 0], [0.0, 0.03, 0.06])
+    assert r2.config_toml == "rate = 1\n"
+    with pytest.raises(TelemetryValueError, match="cycle count"):
+        StreamWriter(tmp_path / "bad.tlm", header30).write({"n": 2, "data": {}})
