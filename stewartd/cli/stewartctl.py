@@ -269,11 +269,13 @@ def _run(args: argparse.Namespace) -> int:
         run = st.get("run")
         if run is None:
             break
-        done = int(run["progress"] * 40)
-        sys.stderr.write(f"\r[{'#' * done}{'.' * (40 - done)}] {run['progress'] * total:5.1f}/{total:.1f} s")
-        sys.stderr.flush()
+        if sys.stderr.isatty():
+            done = int(run["progress"] * 40)
+            sys.stderr.write(f"\r[{'#' * done}{'.' * (40 - done)}] {run['progress'] * total:5.1f}/{total:.1f} s")
+            sys.stderr.flush()
         time.sleep(0.2)
-    sys.stderr.write("\n")
+    if sys.stderr.isatty():
+        sys.stderr.write(f"\r[{'#' * 40}] {total:5.1f}/{total:.1f} s\n")
     last = st.get("last_run") or {}
     if st["faults"]:
         f = st["faults"][0]
