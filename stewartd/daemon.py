@@ -37,7 +37,7 @@ import structlog
 
 from stewartd.loop import STATE_CODES, ControlLoop, State
 from stewartd.loop import CommandRefused as LoopRefused
-from stewartd.protocol import CommandRefused, CommandServer, ServerSetupError
+from stewartd.protocol import CommandRefused, CommandServer, Deferred, ServerSetupError
 from stewartd.supervisor import FAULT_CODES, CommandRejected
 from stewartd.telemetry import FIELDS, TelemetryTap, TelemetryValueError, make_header, stream_rows
 
@@ -202,6 +202,7 @@ class Daemon:
         self._last_state = loop.state
         self._last_fault = None
         self._summary_every = max(1, int(round(d.summary_interval_s / self.period_s)))
+        self._waiting: dict[int, tuple] = {}  # plan ticket -> (deferred reply, command, run)
         self._last_compute_s = 0.0
         self._last_lateness_s = 0.0
 
@@ -235,10 +236,11 @@ class Daemon:
                 pose = list(args.pose[:3]) + [math.radians(a) for a in args.pose[3:]]
                 loop.setpoint(np.array(pose))
                 return {"state": loop.state.value}  # streamed: no log event per setpoint
+            ticket = None
             if cmd == "engage":
-                loop.engage()
+                ticket = loop.engage()
             elif cmd == "park":
-                loop.park()
+                ticket = loop.park()
             elif cmd == "stop":
                 loop.stop()
             elif cmd == "estop":
@@ -247,9 +249,9 @@ class Daemon:
                 loop.reset()
             elif cmd == "move":
                 pose = list(args.pose[:3]) + [math.radians(a) for a in args.pose[3:]]
-                loop.move(np.array(pose), args.duration_s)
+                ticket = loop.move(np.array(pose), args.duration_s)
             elif cmd == "run":
-                return self._start_run(args)
+                return self._start_run(args, peer)
             else:
                 raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
         except LoopRefused as err:
@@ -259,7 +261,33 @@ class Daemon:
         except ValueError as err:  # trajectory refusals and the like: nothing moved
             raise CommandRefused("rejected", str(err)) from None
         log.info("command_accepted", cmd=cmd, uid=peer.uid, state=loop.state.value)
+        if ticket is not None:  # being planned off the loop's thread: the reply comes with the plan
+            return self._defer(ticket, cmd)
         return {"state": loop.state.value}
+
+    def _defer(self, ticket: int, cmd: str, run=None) -> Deferred:
+        d = Deferred(ticket)
+        self._waiting[ticket] = (d, cmd, run)
+        return d
+
+    def _plans_answered(self) -> None:
+        """Reply to the commands whose plans came back in this cycle."""
+        for ticket, ok, message, samples, duration_s in self.loop.plans_done:
+            entry = self._waiting.pop(ticket, None)
+            if entry is None:
+                continue  # the loop's own segments (a fault's park or fade)
+            d, cmd, run = entry
+            if not ok:
+                log.info("command_refused", cmd=cmd, reason=message)
+                self.server.fail(d, "rejected", message)
+                continue
+            if run is not None:
+                self._begin_run(run)
+                self.server.complete(d, {"state": self.loop.state.value, "samples": samples,
+                                         "duration_s": duration_s})
+            else:
+                self.server.complete(d, {"state": self.loop.state.value})
+        self.loop.plans_done.clear()
 
     def _subscribe(self, args, peer) -> dict:
         if peer.client_id not in self.subscriptions and len(self.subscriptions) >= self.rig.daemon.max_subscribers:
@@ -297,7 +325,7 @@ class Daemon:
             if frame is not None and not self.server.push(cid, {"telemetry": frame}):
                 del self.subscriptions[cid]  # gone (or dropped for not reading)
 
-    def _start_run(self, args) -> dict:
+    def _start_run(self, args, peer) -> dict | Deferred:
         """Run a scenario's profile (its plant overrides and faults are for SIL runs of
         ``stewartctl sim`` and are ignored here). Arrays for the tracking summary are allocated
         now, not in the cycle."""
@@ -316,14 +344,26 @@ class Daemon:
                                      "args.scenario") from None
         check_rig(sc, self.rig)
         duration = args.duration_s if args.duration_s is not None else sc.duration_s
-        traj = self.loop.run(sc.build_profile(self.rig.trajectory.ramp_s, duration))
+        # a robust law gets the bounds of this profile, as `stewartctl sim` gives it
+        ticket = self.loop.run(sc.build_profile(self.rig.trajectory.ramp_s, duration), redesign=True)
+        log.info("command_accepted", cmd="run", uid=peer.uid, scenario=sc.name, duration_s=duration)
+        run = {"scenario": sc, "duration_s": duration}
+        if ticket is not None:
+            self.last_run = None
+            return self._defer(ticket, "run", run)
+        self._begin_run(run)
+        traj = self.loop.trajectory
+        return {"state": self.loop.state.value, "samples": len(traj), "duration_s": float(traj.t_s[-1])}
+
+    def _begin_run(self, run: dict) -> None:
+        """The profile starts: arrays for its tracking summary (allocated once, not per cycle)."""
+        traj = self.loop.trajectory
         n = len(traj)
-        self._run = {"scenario": sc, "k": 0, "n": n, "duration_s": duration,
-                     "t": np.asarray(traj.t_s).copy(), "cmd": np.full((n, 6), np.nan),
-                     "meas": np.full((n, 6), np.nan)}
+        self._run = {**run, "k": 0, "n": n, "t": np.asarray(traj.t_s).copy(),
+                     "cmd": np.full((n, 6), np.nan), "meas": np.full((n, 6), np.nan)}
         self.last_run = None
-        log.info("run_started", scenario=sc.name, duration_s=duration)
-        return {"state": self.loop.state.value, "samples": n, "duration_s": float(traj.t_s[-1])}
+        log.info("run_started", scenario=run["scenario"].name, duration_s=run["duration_s"],
+                 design=self.loop.controller.design.summary()["region"] if self.loop.controller.design else None)
 
     def _record_run(self) -> None:
         r = self._run
@@ -364,6 +404,8 @@ class Daemon:
 
     def _after_cycle(self) -> None:
         loop = self.loop
+        if loop.plans_done:
+            self._plans_answered()
         if self.subscriptions:
             y_sp = loop._y_sp if loop._y_sp is not None else loop.y_m
             if self.tap.store(loop.t_s, STATE_CODES[loop.state], self._last_compute_s,
@@ -455,6 +497,7 @@ class Daemon:
                 sleep_until_ns(next_ns)
         finally:
             gc.enable()
+            self.loop.planner.close()
             self.server.close()
             board.close()
             log.info("loop_stopped", state=self.loop.state.value, **self.stats.as_dict())

@@ -227,3 +227,13 @@ def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
                   float(a_max), sig_lo, sig_hi, eta, R_z, eta1, R_z1, len(P_region), region,
                   ctl.s1_per_s, ctl.eps, ctl.eps1, math.sqrt(6) * v_free)
 
+
+
+def design_for(rig: "RigConfig", traj) -> Design:
+    """Bounds for the region a trajectory (:class:`~stewartd.trajectory.LegTrajectory`) visits:
+    its poses, and the largest |y_dot_d| and |y_ddot_d| it asks for (the paper's rho depends on
+    them; the whole workspace violates Assumption 2 on the reference rigs). ``stewartctl sim``
+    and the daemon's ``run`` design with this, so both follow a profile with the same gains."""
+    v_max = float(np.linalg.norm(traj.yd_d, axis=1).max())
+    a_max = float(np.linalg.norm(traj.ydd_d, axis=1).max())
+    return compute_design(rig, poses=traj.pose, v_max=v_max, a_max=a_max, samples=400)

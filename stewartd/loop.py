@@ -34,7 +34,8 @@ from stewartd.estimator import VelocityEstimator
 from stewartd.kinematics import inverse
 from stewartd.supervisor import (FAULT_CODES, CommandRejected, Fault, Reaction, Supervisor,
                                  check_move, make_fault)
-from stewartd.trajectory import LegTrajectory, Profile, check_trajectory, sample, smoothstep
+from stewartd.planner import InlinePlanner, PlanRefused
+from stewartd.trajectory import LegTrajectory, Profile, smoothstep
 
 if TYPE_CHECKING:
     from stewartd.config import RigConfig
@@ -101,10 +102,15 @@ class ControlLoop:
     """The cycle and the states; ``cycle(t_s, lateness_s, missed_streak)`` once per period."""
 
     def __init__(self, rig: "RigConfig", board, controller, estimator: VelocityEstimator | None = None,
-                 supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20):
+                 supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
+                 planner=None):
         self.rig = rig
         self.board = board
         self.controller = controller
+        self.planner = planner or InlinePlanner(rig)
+        self._pending: tuple[int, State, bool] | None = None  # (ticket, after, redesign) being planned
+        #: answers to plans (ticket, ok, message, samples, duration_s), for the daemon's replies
+        self.plans_done: list[tuple[int, bool, str, int, float]] = []
         self.dt_s = 1.0 / rig.loop.rate_hz
         self.estimator = estimator or VelocityEstimator(rig, self.dt_s)
         self.supervisor = supervisor or Supervisor(rig, self.dt_s)
@@ -138,22 +144,48 @@ class ControlLoop:
 
     # -- commands --------------------------------------------------------------------------
 
-    def _segment(self, profile: Profile, after: State, internal: bool = False) -> None:
-        """Follow ``profile`` from the next cycle. Operator motions are checked in full
-        (workspace with margin, axis limits, leg speed and acceleration); the loop's own
-        engage, park and fade segments leave the pose-limit box by design (the settled pose
-        sits low), so they are checked in leg space only, against the cushion margin."""
-        traj = sample(self.rig, profile, self.rig.loop.rate_hz)
-        if internal:
-            m = self.rig.supervisor.cushion_margin_m
-            lo, hi = self.rig.legs.min_length_m + m, self.rig.legs.max_length_m - m
-            if traj.y_d.min() < lo or traj.y_d.max() > hi:
-                raise CommandRefused(self.state, "the segment would bring a leg within the cushion margin")
-            if np.abs(traj.yd_d).max() > self.rig.workspace.max_leg_speed_m_s * 1.001:
-                raise CommandRefused(self.state, "the segment would exceed the leg speed limit")
-        else:
-            check_trajectory(self.rig, traj)
-        self._traj, self._k, self._after = traj, 0, after
+    def _segment(self, profile: Profile, after: State, internal: bool = False,
+                 redesign: bool = False) -> int | None:
+        """Follow ``profile`` (checked by :func:`stewartd.planner.plan_segment`: operator
+        motions in full, the loop's own engage, park and fade in leg space). With the inline
+        planner it is planned now (a refusal raises) and followed from the next cycle, and None
+        is returned. With the planning process the request goes out and its ticket is returned:
+        the loop holds where it is until the answer comes (:meth:`_take_plan`), and the answer
+        lands in :attr:`plans_done`. ``redesign``: the robust law gets bounds for this profile."""
+        design_for = self.controller.name if redesign and self.controller.needs_design else None
+        ticket = self.planner.submit(profile, internal, design_for)
+        self._pending = (ticket, after, internal)
+        self._traj = None
+        if self.planner.inline:
+            result = self.planner.poll()
+            if result.error is not None:
+                self._pending = None
+                if internal:
+                    raise CommandRefused(self.state, result.error)
+                raise PlanRefused(result.error)
+            self._take_plan(result)
+            self.plans_done.clear()  # answered by the call itself
+            return None
+        return ticket
+
+    def _take_plan(self, result) -> None:
+        """Apply a planner's answer: follow the trajectory, or stay holding if it was refused
+        (an engage that cannot be planned goes back to STANDBY; nothing moved)."""
+        if self._pending is None or result.ticket != self._pending[0]:
+            return  # an answer to a request that a stop, a fault or a reset cancelled
+        ticket, after, internal = self._pending
+        self._pending = None
+        if result.error is not None:
+            self.plans_done.append((ticket, False, result.error, 0, 0.0))
+            if self.state is State.ENGAGING:
+                self.state = State.STANDBY
+            elif self.state is State.PARKING:
+                self.state = State.ENGAGED  # holding where it is
+            return
+        if result.design is not None:
+            self.controller = type(self.controller)(self.rig, result.design)
+        self._traj, self._k, self._after = result.traj, 0, after
+        self.plans_done.append((ticket, True, "", len(result.traj), float(result.traj.t_s[-1])))
 
     def transfer_time_s(self, a, b) -> float:
         """Time for a quintic move from pose a to pose b that the hydraulics can follow: no leg
@@ -168,39 +200,53 @@ class ControlLoop:
     def _current_pose_cmd(self) -> np.ndarray:
         return self.pose_cmd.copy()
 
-    def engage(self) -> None:
+    def engage(self) -> int | None:
         if self.state is not State.STANDBY:
             raise CommandRefused(self.state, "engage needs STANDBY")
         self._y_sp = self.y_m.copy()
+        self._hold_here()  # while the rise is planned
         start = self.pose_meas.copy() if np.all(np.isfinite(self.pose_meas)) else self.settled
-        self._segment(MoveProfile(start, self.neutral, self.transfer_time_s(start, self.neutral)),
-                      State.ENGAGED, internal=True)
+        self.pose_cmd[:] = start  # the command while the rise is planned: where it is
+        ticket = self._segment(MoveProfile(start, self.neutral, self.transfer_time_s(start, self.neutral)),
+                               State.ENGAGED, internal=True)
         self.supervisor.reset_timers()
         self.supervisor.host_seen()
         self.state = State.ENGAGING
+        return ticket
 
-    def park(self) -> None:
+    def park(self) -> int | None:
         if self.state not in (State.ENGAGED, State.ENGAGING):
             raise CommandRefused(self.state, "park needs ENGAGED or ENGAGING")
-        self._start_park()
+        return self._start_park()
 
-    def _start_park(self) -> None:
+    def _start_park(self) -> int | None:
         a = self._current_pose_cmd()
-        self._segment(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)), State.STANDBY,
-                      internal=True)
+        self._hold_here()
+        ticket = self._segment(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
+                               State.STANDBY, internal=True)
         if self.state is not State.FAULT:
             self.state = State.PARKING
+        self.streaming = False
+        return ticket
+
+    def _hold_here(self) -> None:
+        """Hold the present setpoint (a motion cut short stays where it had got to)."""
+        self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
 
     def stop(self) -> None:
         """Controlled stop: cancel the motion and hold the present setpoint."""
         if self.state not in (State.ENGAGED, State.ENGAGING, State.PARKING):
             raise CommandRefused(self.state, "nothing is moving")
         self._traj = None
-        self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
+        self._pending = None
+        self._hold_here()
+        self.streaming = False
         self.state = State.ENGAGED  # holding is engaged (a stopped park no longer waits forever)
 
     def estop(self) -> None:
         self._traj = None
+        self._pending = None
+        self.streaming = False
         self.state = State.ESTOP
         self.dump_open = True
 
@@ -211,12 +257,13 @@ class ControlLoop:
             raise CommandRefused(self.state, f"the cause is still there: {self.fault.message}")
         regulating = (self.state is State.FAULT and self.fault is not None
                       and self.fault.reaction < Reaction.STOP and not self._parked_in_fault)
-        if regulating and self._traj is not None:
+        if regulating and self.busy:
             raise CommandRefused(self.state, "the platform is still on its way after the fault "
                                  "(fading or parking); reset when it has arrived")
         self.fault = None
         self.dump_open = False
         self._traj = None
+        self._pending = None
         self._parked_in_fault = False
         self._good = 0
         self.streaming = False
@@ -229,16 +276,17 @@ class ControlLoop:
             self._hold_y = None
             self.state = State.OFF  # valves null; back to STANDBY after good cycles
 
-    def move(self, pose, duration_s: float) -> None:
-        if self.state is not State.ENGAGED or self._traj is not None:
+    def move(self, pose, duration_s: float) -> int | None:
+        if self.state is not State.ENGAGED or self.busy:
             raise CommandRefused(self.state, "move needs ENGAGED and at rest")
         if not (math.isfinite(duration_s) and duration_s > 0):
             raise CommandRefused(self.state, f"duration must be a positive time, got {duration_s!r}")
         check_move(self.rig, pose)
-        self._segment(MoveProfile(self._current_pose_cmd(), pose, duration_s), State.ENGAGED)
-        self._hold_y = None
+        self._hold_here()
+        ticket = self._segment(MoveProfile(self._current_pose_cmd(), pose, duration_s), State.ENGAGED)
         self.streaming = False
         self.supervisor.host_seen()
+        return ticket
 
     def setpoint(self, pose) -> None:
         """A streamed host setpoint (motion cueing at the host's rate): the platform follows it,
@@ -247,7 +295,7 @@ class ControlLoop:
         ``host_timeout``), it never holds the last command. A setpoint that leaves the
         workspace, or moves a leg more than ``supervisor.max_setpoint_jump_m`` from the last
         one, is refused and changes nothing."""
-        if self.state is not State.ENGAGED or self._traj is not None:
+        if self.state is not State.ENGAGED or self.busy:
             raise CommandRefused(self.state, "setpoints need ENGAGED and no move or profile running")
         check_move(self.rig, pose)
         y = self.rig.solver.inverse(pose)
@@ -264,22 +312,30 @@ class ControlLoop:
             self.streaming = True
         self.supervisor.host_seen()
 
-    def run(self, profile: Profile) -> LegTrajectory:
-        """Follow a whole profile (it must start where the platform is commanded: neutral)."""
-        if self.state is not State.ENGAGED or self._traj is not None:
+    def run(self, profile: Profile, redesign: bool = False) -> int | None:
+        """Follow a whole profile (it must start where the platform is commanded: neutral).
+        ``redesign``: a robust law gets its bounds for this profile before it starts (what
+        ``stewartctl sim`` does), else it keeps its design."""
+        if self.state is not State.ENGAGED or self.busy:
             raise CommandRefused(self.state, "run needs ENGAGED and at rest")
         start = profile.evaluate(np.array([0.0]))[0][0]
         if np.abs(start - self._current_pose_cmd()).max() > 1e-6:
             raise CommandRefused(self.state, "the profile must start at the commanded pose (neutral)")
-        self._segment(profile, State.ENGAGED)
-        self._hold_y = None
+        self._hold_here()
+        ticket = self._segment(profile, State.ENGAGED, redesign=redesign)
         self.streaming = False
         self.supervisor.host_seen()
-        return self._traj
+        return ticket
 
     @property
     def busy(self) -> bool:
-        return self._traj is not None
+        """Following a segment, or waiting for one to be planned."""
+        return self._traj is not None or self._pending is not None
+
+    @property
+    def trajectory(self) -> LegTrajectory | None:
+        """The segment being followed (None when holding or while planning)."""
+        return self._traj
 
     # -- the cycle ---------------------------------------------------------------------------
 
@@ -293,17 +349,20 @@ class ControlLoop:
         if self.fault is None or fault.reaction > self.fault.reaction:
             self.fault = fault
         self.state = State.FAULT
+        self.streaming = False
         if fault.reaction == Reaction.ESTOP:
             self.estop()
         elif fault.reaction == Reaction.STOP:
             self._traj = None
+            self._pending = None
         elif fault.code == "host_timeout":
-            self.streaming = False
             a = self._current_pose_cmd()
+            self._hold_here()
             self._segment_safe(MoveProfile(a, self.neutral, self.transfer_time_s(a, self.neutral)), State.FAULT)
         elif fault.reaction == Reaction.PARK or fault.reaction == Reaction.HOLD:
             self._traj = None
-            self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
+            self._pending = None
+            self._hold_here()
             if fault.reaction == Reaction.PARK:
                 a = self._current_pose_cmd()
                 self._segment_safe(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
@@ -314,8 +373,18 @@ class ControlLoop:
             self._segment(profile, after, internal=True)
         except (ValueError, CommandRefused):
             self._traj = None  # cannot plan a way back: hold where we are
+            self._pending = None
 
     def cycle(self, lateness_s: float = 0.0, missed_streak: int = 0) -> CycleOutput:
+        if self._pending is not None and not self.planner.inline:
+            try:
+                result = self.planner.poll()
+            except ValueError as err:  # the planning process died: hold, and say so
+                result = None
+                self.plans_done.append((self._pending[0], False, str(err), 0, 0.0))
+                self._pending = None
+            if result is not None:
+                self._take_plan(result)
         sample_ad = self.board.read()
         self.t_s = sample_ad.time_s
         v = sample_ad.volts
@@ -360,7 +429,7 @@ class ControlLoop:
             fk.converged, fk.reason, self.pose_cmd if moving else None,
             self.controller.saturated,
             missed_streak, moving,
-            watch_host=self.streaming and self.state is State.ENGAGED and self._traj is None,
+            watch_host=self.streaming and self.state is State.ENGAGED and not self.busy,
             y_cmd=self._y_sp if controlling else None)
         if fault is not None and self.state not in (State.FAULT, State.ESTOP):
             self._latch(fault)

@@ -88,6 +88,7 @@ from stewartd.errors import StewartdError
 
 __all__ = [
     "COMMANDS", "BadFrame", "CommandRefused", "CommandServer", "Connection", "DaemonDisconnected",
+    "Deferred",
     "DaemonNotRunning", "DaemonPermissionDenied", "DaemonRefused", "DaemonTimeout", "FrameDecoder",
     "FrameTooLarge", "Peer", "PollStats", "ProtocolError", "RequestError", "ServerClosedError",
     "ServerSetupError", "SocketInUse", "call", "encode_frame", "error_reply", "ok_reply",
@@ -574,6 +575,21 @@ def _listening(path: str) -> bool:
     return True
 
 
+class Deferred:
+    """What a handler returns when its answer comes later (a motion being planned off the
+    loop's thread): the server sends nothing now and fills in who asked; the daemon answers
+    with :meth:`CommandServer.complete` or :meth:`CommandServer.fail`. The client just waits
+    for its reply, as for any other request."""
+
+    __slots__ = ("key", "client_id", "request_id", "cmd")
+
+    def __init__(self, key=None):
+        self.key = key
+        self.client_id: int | None = None
+        self.request_id: int | None = None
+        self.cmd: str | None = None
+
+
 class CommandServer:
     """The daemon's command socket, served one bounded, non-blocking :meth:`poll` at a time.
 
@@ -705,6 +721,23 @@ class CommandServer:
         if client is None or client.closing:
             return False
         self._enqueue(client, encode_frame(obj), self._carry)
+        return not client.dead
+
+    def complete(self, deferred: "Deferred", result: Mapping) -> bool:
+        """Send the reply a handler deferred; False when its client has gone."""
+        return self._send_deferred(deferred, ok_reply(deferred.request_id, result))
+
+    def fail(self, deferred: "Deferred", code: str, message: str, field: str | None = None) -> bool:
+        """Send the refusal of a request whose handler deferred its answer."""
+        return self._send_deferred(deferred, error_reply(deferred.request_id, code, message, field))
+
+    def _send_deferred(self, deferred: "Deferred", reply: dict) -> bool:
+        if self._closed:
+            raise ServerClosedError("the command server is closed")
+        client = self._clients.get(deferred.client_id)
+        if client is None or client.closing or deferred.request_id is None:
+            return False
+        self._enqueue(client, encode_frame(reply), self._carry)
         return not client.dead
 
     def poll(self, budget_s: float) -> PollStats:
@@ -853,6 +886,9 @@ class CommandServer:
                 f"to move it ({open_to_all} are open to every user of the socket)"))
         try:
             result = self._handler(cmd, args, peer)
+            if isinstance(result, Deferred):  # answered later by complete() or fail()
+                result.client_id, result.request_id, result.cmd = peer.client_id, request_id, cmd
+                return b""
             if result is None:
                 result = {}
             if not isinstance(result, Mapping):

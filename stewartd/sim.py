@@ -23,12 +23,12 @@ import numpy as np
 
 from stewartd import metrics
 from stewartd.controllers import controller_class
-from stewartd.design import Design, compute_design
+from stewartd.design import Design, design_for
 from stewartd.estimator import VelocityEstimator
 from stewartd.loop import ControlLoop, State
 from stewartd.scenario import Scenario, check_rig
 from stewartd.supervisor import Supervisor
-from stewartd.trajectory import LegTrajectory, check_trajectory, sample
+from stewartd.trajectory import check_trajectory, sample
 from stewartd.workspace import AXES
 
 if TYPE_CHECKING:
@@ -61,14 +61,6 @@ class SimResult:
     record: SimRecord
     design: Design | None
     summary: dict = field(default_factory=dict)
-
-
-def design_for(rig: "RigConfig", traj: LegTrajectory) -> Design:
-    """Bounds for the region the trajectory visits (the paper's rho depends on the bounds of
-    y_dot_d and y_ddot_d; the whole workspace violates Assumption 2 on the reference rigs)."""
-    v_max = float(np.linalg.norm(traj.yd_d, axis=1).max())
-    a_max = float(np.linalg.norm(traj.ydd_d, axis=1).max())
-    return compute_design(rig, poses=traj.pose, v_max=v_max, a_max=a_max, samples=400)
 
 
 class _Unsupervised(Supervisor):

@@ -111,6 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         faults = [parse_sil_fault(f) for f in args.sil_fault]
         loop = build(rig, args.backend, args.seed, faults)
         config_text = Path(args.config).read_text(encoding="utf-8")
+        if args.clock == "realtime":
+            # plans (tens to hundreds of ms each) are made in a child process, off the loop
+            from stewartd.planner import ProcessPlanner
+
+            loop.planner = ProcessPlanner(config_text, args.config)
         daemon = Daemon(rig, loop, args.socket, clock=args.clock, config_text=config_text)
     except (OSError, ValueError) as err:
         print(f"stewartd: cannot start: {err}", file=sys.stderr)

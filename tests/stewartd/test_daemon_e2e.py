@@ -123,6 +123,15 @@ def test_realtime_clock_keeps_its_rate(tmp_path):
         assert 0.7 * dt * 1000 < cycles < 1.3 * dt * 1000 + 300
         assert cycles + st1["loop"]["missed_deadlines"] < 1.3 * dt * 1000 + 300
         assert st1["loop"]["compute_p99_s"] > 0
+        # engage on the realtime clock: the 20 s rise is planned in the planning process, so
+        # the loop keeps its deadlines meanwhile (planned in the cycle it would miss ~80 in a
+        # row, a deadline_streak fault); the reply comes when the plan is there
+        p = ctl(sock, "engage")
+        assert p.returncode == 0 and "ENGAGING" in p.stdout, p.stderr
+        time.sleep(0.5)
+        st = status(sock)
+        assert st["state"] == "ENGAGING" and st["busy"] and st["faults"] == [], st["faults"]
+        assert ctl(sock, "estop").returncode == 0
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=30)
@@ -206,7 +215,10 @@ def test_a_silent_streaming_host_fades_to_neutral(daemon):
     wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 90)
     with Connection(str(sock)) as conn:  # a host streams a 25 mm heave, 0.5 mm a setpoint
         for k in range(1, 51):
-            assert conn.request("setpoint", {"pose": [0, 0, 0.0005 * k, 0, 0, 0]})["state"] == "ENGAGED"
+            try:
+                assert conn.request("setpoint", {"pose": [0, 0, 0.0005 * k, 0, 0, 0]})["state"] == "ENGAGED"
+            except Exception:
+                raise AssertionError(f"setpoint {k}: {conn.request('faults')}") from None
         st = conn.request("status")
         assert st["streaming"] and st["state"] == "ENGAGED"
         # a setpoint that jumps is refused and changes nothing

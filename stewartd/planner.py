@@ -1,0 +1,218 @@
+"""Planning a motion segment: sample a profile at the loop rate, check it, and (for a profile a
+robust law will follow) design the controller's bounds for it, off the control loop's thread.
+
+Sampling and checking cost tens to hundreds of milliseconds (a 20 s engage ~80 ms, the paper's
+32 s profile ~270 ms here): done inside a 1 kHz cycle that is a streak of missed deadlines, a
+fault by itself. So the daemon plans in a child process (:class:`ProcessPlanner`), started
+before the loop, at normal priority, on whatever core is free: the loop submits a request and
+polls for the answer in later cycles, holding where it is meanwhile. The result travels as one
+``.npy`` file in shared memory (``/dev/shm``), mapped by the loop (no copy, no pickling of
+megabytes) and unlinked at once; the design (a few small arrays) is pickled on the pipe.
+
+:class:`InlinePlanner` plans at once in the caller's thread: for ``stewartctl sim``, the tests
+and the daemon's lockstep clock, where nothing waits on a deadline and the same cycle must give
+the same result every time.
+
+Both run the same :func:`plan_segment` (and :func:`stewartd.design.design_for`), so a plan does
+not depend on where it was made.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from stewartd.errors import StewartdError
+from stewartd.trajectory import LegTrajectory, Profile, check_trajectory, sample
+
+if TYPE_CHECKING:
+    from stewartd.config import RigConfig
+    from stewartd.design import Design
+
+_FIELDS = ("t_s", "pose", "pose_rate", "pose_accel", "y_d", "yd_d", "ydd_d")
+_WIDTH = 1 + 6 * 6
+
+
+class PlanRefused(StewartdError, ValueError):
+    """A segment that may not be followed (it leaves the workspace, a leg would go too fast, a
+    robust law's assumptions fail on it); the message says which and where."""
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    ticket: int
+    traj: LegTrajectory | None
+    design: "Design | None"
+    error: str | None
+
+
+def plan_segment(rig: "RigConfig", profile: Profile, internal: bool) -> LegTrajectory:
+    """Sample ``profile`` at the loop rate and check it. An operator's motion (``internal``
+    false) is checked in full (:func:`check_trajectory`: workspace with margin, axis limits, leg
+    speed and acceleration); the loop's own engage, park and fade segments leave the pose-limit
+    box by design (the settled pose sits low), so they are checked in leg space only, against
+    the cushion margin and the leg speed limit. Raises :class:`PlanRefused`."""
+    traj = sample(rig, profile, rig.loop.rate_hz)
+    if internal:
+        m = rig.supervisor.cushion_margin_m
+        lo, hi = rig.legs.min_length_m + m, rig.legs.max_length_m - m
+        if not np.all(np.isfinite(traj.y_d)) or traj.y_d.min() < lo or traj.y_d.max() > hi:
+            raise PlanRefused("the segment would bring a leg within the cushion margin")
+        if np.abs(traj.yd_d).max() > rig.workspace.max_leg_speed_m_s * 1.001:
+            raise PlanRefused("the segment would exceed the leg speed limit")
+    else:
+        try:
+            check_trajectory(rig, traj)
+        except ValueError as err:
+            raise PlanRefused(str(err)) from None
+    return traj
+
+
+def design_segment(rig: "RigConfig", traj: LegTrajectory, controller_name: str) -> "Design":
+    """The robust law's bounds over the poses, speeds and accelerations of ``traj`` (what
+    ``stewartctl sim`` designs for the same profile); refused when the law cannot use them."""
+    from stewartd.controllers import controller_class
+    from stewartd.design import design_for
+
+    design = design_for(rig, traj)
+    try:
+        controller_class(controller_name)(rig, design)  # the law's own checks (Assumption 2)
+    except ValueError as err:
+        raise PlanRefused(f"{controller_name} cannot follow this profile: {err}") from None
+    return design
+
+
+def _plan(rig, ticket, profile, internal, controller_name) -> tuple[LegTrajectory | None, object, str | None]:
+    try:
+        traj = plan_segment(rig, profile, internal)
+        design = design_segment(rig, traj, controller_name) if controller_name else None
+        return traj, design, None
+    except (ValueError, ArithmeticError) as err:
+        return None, None, str(err)
+
+
+class InlinePlanner:
+    """Plans at once, in the caller's thread; :meth:`poll` gives the answer on the next call."""
+
+    inline = True
+
+    def __init__(self, rig: "RigConfig"):
+        self.rig = rig
+        self._next = 1
+        self._done: list[PlanResult] = []
+
+    def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
+        ticket = self._next
+        self._next += 1
+        traj, design, error = _plan(self.rig, ticket, profile, internal, design_for)
+        self._done.append(PlanResult(ticket, traj, design, error))
+        return ticket
+
+    def poll(self) -> PlanResult | None:
+        return self._done.pop(0) if self._done else None
+
+    def close(self) -> None:
+        pass
+
+
+# ---------------------------------------------------------------------------------------------
+# The planning process
+
+
+def _shm_dir() -> str:
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
+
+
+def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (runs in the child)
+    import tomllib
+
+    from stewartd.config import parse_rig
+
+    rig = parse_rig(tomllib.loads(config_text), source)
+    rig.solver  # noqa: B018 (build the cached solver before the first request)
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return  # the daemon is gone
+        if request is None:
+            return
+        ticket, profile, internal, controller_name = request
+        traj, design, error = _plan(rig, ticket, profile, internal, controller_name)
+        path = None
+        if traj is not None:
+            table = np.empty((len(traj), _WIDTH))
+            table[:, 0] = traj.t_s
+            for j, name in enumerate(_FIELDS[1:]):
+                table[:, 1 + 6 * j:7 + 6 * j] = getattr(traj, name)
+            fd, path = tempfile.mkstemp(prefix="stewartd-plan-", suffix=".npy", dir=_shm_dir())
+            with os.fdopen(fd, "wb") as fh:
+                np.save(fh, table)
+        conn.send((ticket, path, design, error))
+
+
+def _mapped_trajectory(path: str) -> LegTrajectory:
+    table = np.load(path, mmap_mode="r")
+    os.unlink(path)  # the mapping stays valid; nothing is left behind
+    cols = [table[:, 0]] + [table[:, 1 + 6 * j:7 + 6 * j] for j in range(6)]
+    return LegTrajectory(*cols)
+
+
+class ProcessPlanner:
+    """Plans in a child process (see the module docstring). Start it before the loop runs
+    (the child is spawned fresh: it inherits no realtime priority or locked memory)."""
+
+    inline = False
+
+    def __init__(self, config_text: str, source: str = "<daemon config>"):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_worker, args=(child, config_text, source),
+                                 name="stewartd-planner", daemon=True)
+        self._proc.start()
+        child.close()
+        self._next = 1
+
+    def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
+        ticket = self._next
+        self._next += 1
+        try:
+            self._conn.send((ticket, profile, internal, design_for))
+        except (OSError, ValueError) as err:
+            raise PlanRefused(f"the planning process is not available ({err})") from None
+        return ticket
+
+    def poll(self) -> PlanResult | None:
+        """The next answer, or None (never blocks)."""
+        try:
+            if not self._conn.poll(0):
+                if not self._proc.is_alive():
+                    raise PlanRefused("the planning process has died")
+                return None
+            ticket, path, design, error = self._conn.recv()
+        except (EOFError, OSError) as err:
+            raise PlanRefused(f"the planning process is not available ({err})") from None
+        traj = _mapped_trajectory(path) if path is not None else None
+        return PlanResult(ticket, traj, design, error)
+
+    def wait(self, timeout_s: float = 30.0) -> PlanResult | None:
+        """Block for the next answer (tests, and start-up)."""
+        if self._conn.poll(timeout_s):
+            return self.poll()
+        return None
+
+    def close(self) -> None:
+        try:
+            self._conn.send(None)
+        except (OSError, ValueError):
+            pass
+        self._proc.join(5)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._conn.close()

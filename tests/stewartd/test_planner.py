@@ -1,0 +1,77 @@
+"""Planning off the loop's thread: the planning process gives the same plans as the inline
+planner (it runs the same code on the same rig text), refusals come back as answers, and the
+loop holds while it waits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stewartd.loop import MoveProfile, State
+from stewartd.planner import InlinePlanner, ProcessPlanner
+from tests.conftest import REPO_ROOT
+from tests.stewartd.test_loop import make_loop, run
+
+CONFIG = REPO_ROOT / "config" / "motion-bed.toml"
+
+
+@pytest.fixture(scope="module")
+def process_planner():
+    planner = ProcessPlanner(CONFIG.read_text(), str(CONFIG))
+    yield planner
+    planner.close()
+
+
+def test_the_process_plans_exactly_what_the_inline_planner_plans(motion_bed, process_planner):
+    inline = InlinePlanner(motion_bed)
+    move = MoveProfile(np.zeros(6), np.array([0.02, 0, 0.05, 0, 0.05, 0]), 2.0)
+    a = inline.poll() if inline.submit(move, False) else None
+    ticket = process_planner.submit(move, False)
+    b = process_planner.wait(60)
+    assert b.ticket == ticket and b.error is None and a.error is None
+    for name in ("t_s", "pose", "pose_rate", "pose_accel", "y_d", "yd_d", "ydd_d"):
+        np.testing.assert_array_equal(getattr(a.traj, name), getattr(b.traj, name))
+    # a robust law's design for the profile comes with it, the same as designed here
+    process_planner.submit(move, False, "robust-geometric")
+    c = process_planner.wait(60)
+    inline.submit(move, False, "robust-geometric")
+    d = inline.poll()
+    assert c.design.summary() == d.design.summary()
+
+
+def test_refusals_come_back_as_answers(process_planner):
+    far = MoveProfile(np.zeros(6), np.array([0.5, 0, 0, 0, 0, 0]), 20.0)
+    ticket = process_planner.submit(far, False)
+    r = process_planner.wait(60)
+    assert r.ticket == ticket and r.traj is None and "surge" in r.error
+    assert process_planner.poll() is None  # nothing else pending, and it does not block
+
+
+def test_the_loop_holds_while_the_process_plans(motion_bed, process_planner):
+    loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
+    loop.planner = process_planner
+    run(loop, board, 0.05)
+    assert loop.state is State.STANDBY
+    y0 = loop.y_m.copy()
+    ticket = loop.engage()
+    assert ticket is not None and loop.busy and loop.trajectory is None
+    assert loop.state is State.ENGAGING
+    # a few cycles while the answer is on its way: the platform is held (under control)
+    for _ in range(30):
+        run(loop, board, 0.001)
+        if loop.trajectory is not None:
+            break
+    assert np.abs(loop.y_m - y0).max() < 0.001
+    while loop.trajectory is None:  # lockstep here: wait for the answer as long as it takes
+        r = loop.planner.wait(60)
+        loop._take_plan(r)
+    assert loop.fault is None, loop.fault
+    assert loop.plans_done and loop.plans_done[-1][:2] == (ticket, True)
+    # a move planned while engaging is refused at once (not at rest)
+    from stewartd.loop import CommandRefused
+
+    with pytest.raises(CommandRefused):
+        loop.move(np.array([0, 0, 0.01, 0, 0, 0]), 1.0)
+    # stop cancels: a late answer to a cancelled plan is ignored
+    loop.stop()
+    assert not loop.busy and loop.state is State.ENGAGED
