@@ -265,3 +265,28 @@ def test_record_watch_and_export(daemon, tmp_path):
     csv = tmp_path / "standby.csv"
     p = ctl(sock, "export", str(out), "--csv", str(csv))
     assert p.returncode == 0 and len(csv.read_text().splitlines()) == 1501
+
+
+def test_socket_mode_from_config_and_unknown_permitted_group_refused(tmp_path):
+    import stat
+
+    text = (REPO_ROOT / "config" / "motion-bed.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('permitted_groups = []', 'permitted_groups = ["no-such-group-xyz"]'))
+    p = subprocess.run([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(bad), "--socket",
+                        str(tmp_path / "b.sock"), "--clock", "lockstep"], cwd=REPO_ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1 and "daemon.permitted_groups: unknown group 'no-such-group-xyz'" in p.stderr
+    assert not (tmp_path / "b.sock").exists()
+    tight = tmp_path / "tight.toml"
+    tight.write_text(text.replace('socket_mode = "0660"', 'socket_mode = "0600"'))
+    sock = tmp_path / "t.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(tight), "--socket",
+                             str(sock), "--clock", "lockstep"], cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        assert stat.S_IMODE(os.stat(sock).st_mode) == 0o600
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=60)
