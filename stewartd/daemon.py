@@ -134,9 +134,15 @@ def try_realtime(priority: int, cpu: int | None) -> dict:
     except (PermissionError, OSError) as err:
         got["sched"] = f"SCHED_OTHER ({err.strerror or err})"
     try:
-        MCL_CURRENT, MCL_FUTURE = 1, 2
-        if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-            got["mlockall"] = True
+        # MCL_ONFAULT: pages are locked as they are first touched, not populated when mapped:
+        # a plan or run record mapped from /dev/shm (megabytes) then costs a page fault per
+        # few cycles instead of locking and filling every page inside one cycle
+        MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+        if (_libc.mlockall(MCL_CURRENT) == 0  # what is mapped now: locked and populated
+                and _libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0):
+            got["mlockall"] = "current|future|onfault"
+        elif _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:  # kernels before 4.4
+            got["mlockall"] = "current|future"
         else:
             got["mlockall"] = f"refused ({os.strerror(ctypes.get_errno())})"
     except AttributeError:
@@ -217,7 +223,8 @@ class Daemon:
             if cmd == "status":
                 out = loop.status()
                 out["loop"] = self.stats.as_dict()
-                out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["scenario"].name}
+                out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["scenario"].name,
+                               "summarising": self._run["summary"] is not None}
                               if self._run is not None else None)
                 out["last_run"] = self.last_run
                 return out
@@ -356,46 +363,49 @@ class Daemon:
         return {"state": self.loop.state.value, "samples": len(traj), "duration_s": float(traj.t_s[-1])}
 
     def _begin_run(self, run: dict) -> None:
-        """The profile starts: arrays for its tracking summary (allocated once, not per cycle)."""
+        """The profile starts: its record (t, command, measurement) goes to a file in shared
+        memory, mapped (nothing allocated or touched now), summarised by the planner at the end."""
+        from stewartd.planner import run_record
+
         traj = self.loop.trajectory
         n = len(traj)
-        self._run = {**run, "k": 0, "n": n, "t": np.asarray(traj.t_s).copy(),
-                     "cmd": np.full((n, 6), np.nan), "meas": np.full((n, 6), np.nan)}
+        path, table = run_record(n)
+        self._run = {**run, "k": 0, "n": n, "t": traj.t_s, "path": path, "table": table,
+                     "summary": None}
         self.last_run = None
         log.info("run_started", scenario=run["scenario"].name, duration_s=run["duration_s"],
                  design=self.loop.controller.design.summary()["region"] if self.loop.controller.design else None)
 
     def _record_run(self) -> None:
         r = self._run
+        if r["summary"] is not None:  # finished: waiting for the planner's summary
+            try:
+                got = self.loop.planner.poll_summary()
+            except ValueError as err:  # the planning process died: no summary, say why
+                got = (r["summary"], {"scenario": r["scenario"].name, "axes": {}, "note": str(err)})
+            if got is not None and got[0] == r["summary"]:
+                self.last_run = got[1]
+                self._run = None
+                log.info("run_finished", scenario=r["scenario"].name, state=self.loop.state.value,
+                         completed=got[1].get("completed"))
+            return
         k = r["k"]
         if k < r["n"]:
-            r["cmd"][k] = self.loop.pose_cmd
-            r["meas"][k] = self.loop.pose_meas
+            row = r["table"][k]
+            row[0] = r["t"][k]
+            row[1:7] = self.loop.pose_cmd
+            row[7:13] = self.loop.pose_meas
             r["k"] = k + 1
         if r["k"] >= r["n"] or not self.loop.busy:
-            self._run = None
-            self.last_run = self._summarise_run(r)
-            log.info("run_finished", scenario=r["scenario"].name, state=self.loop.state.value)
-
-    def _summarise_run(self, r) -> dict:
-        from stewartd import metrics
-        from stewartd.workspace import AXES
-
-        out = {"scenario": r["scenario"].name, "completed": r["k"] >= r["n"], "axes": {}}
-        k = r["k"]
-        for axis, freqs in r["scenario"].excited_axes().items():
-            a = AXES.index(axis)
-            scale = 57.29577951308232 if a >= 3 else 1.0
+            r["table"].flush()
+            r["table"] = None  # unmapped; the planner reads the file
+            sc = r["scenario"]
             try:
-                m = metrics.axis_tracking(r["t"][:k], r["cmd"][:k, a], r["meas"][:k, a], freqs,
-                                          end_s=r["duration_s"], scale=scale)
+                r["summary"] = self.loop.planner.summarise(r["path"], r["k"], sc.name, sc.excited_axes(),
+                                                           r["duration_s"], r["k"] >= r["n"])
             except ValueError as err:
-                out["note"] = str(err)
-                break
-            out["axes"][axis] = {"frequencies_hz": freqs, "amplitude_error": m["amplitude_error"],
-                                 "phase_lag_deg": m["phase_lag_deg"], "rms_error": m["rms_error"],
-                                 "unit": "deg" if a >= 3 else "m"}
-        return out
+                self.last_run = {"scenario": sc.name, "axes": {}, "note": str(err)}
+                self._run = None
 
     def request_stop(self, *_):
         self._stop = True

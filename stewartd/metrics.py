@@ -446,3 +446,25 @@ def plot_tracking(path, t_s, commands: Mapping[str, np.ndarray],
     out = Path(path)
     fig.savefig(out, format="png")
     return out
+
+
+def run_tracking_summary(name: str, excited_axes: dict, t_s, pose_cmd, pose_meas, end_s: float,
+                         completed: bool) -> dict:
+    """The tracking summary of a profile run by the daemon (``stewartctl run``): per excited
+    axis (``{axis: frequencies_hz}``), amplitude error, phase lag and RMS error of the measured
+    pose (FK of the legs) against the command, in m or deg."""
+    from stewartd.workspace import AXES
+
+    out = {"scenario": name, "completed": bool(completed), "axes": {}}
+    for axis, freqs in excited_axes.items():
+        a = AXES.index(axis)
+        scale = 57.29577951308232 if a >= 3 else 1.0
+        try:
+            m = axis_tracking(t_s, pose_cmd[:, a], pose_meas[:, a], freqs, end_s=end_s, scale=scale)
+        except ValueError as err:
+            out["note"] = str(err)
+            break
+        out["axes"][axis] = {"frequencies_hz": list(freqs), "amplitude_error": m["amplitude_error"],
+                             "phase_lag_deg": m["phase_lag_deg"], "rms_error": m["rms_error"],
+                             "unit": "deg" if a >= 3 else "m"}
+    return out

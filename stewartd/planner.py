@@ -15,6 +15,10 @@ the same result every time.
 
 Both run the same :func:`plan_segment` (and :func:`stewartd.design.design_for`), so a plan does
 not depend on where it was made.
+
+The same process computes the tracking summary at the end of a ``run`` (fits of sines over tens
+of thousands of samples: 30-40 ms): the daemon records the run into a file in shared memory
+(:func:`run_record`) and asks for its summary (:meth:`ProcessPlanner.summarise`).
 """
 
 from __future__ import annotations
@@ -40,6 +44,31 @@ _WIDTH = 1 + 6 * 6
 class PlanRefused(StewartdError, ValueError):
     """A segment that may not be followed (it leaves the workspace, a leg would go too fast, a
     robust law's assumptions fail on it); the message says which and where."""
+
+
+def run_record(n: int):
+    """A run's record (t, pose_cmd, pose_meas: ``(n, 13)``) in shared memory, for the daemon to
+    fill a row a cycle and the planning process to summarise. Creating it maps the file and
+    touches nothing (no megabytes allocated in a cycle); returns ``(path, array)``."""
+    fd, path = tempfile.mkstemp(prefix="stewartd-run-", suffix=".npy", dir=_shm_dir())
+    os.close(fd)
+    return path, np.lib.format.open_memmap(path, mode="w+", dtype=np.float64, shape=(n, 13))
+
+
+def summarise_record(path: str, k: int, name: str, excited_axes: dict, end_s: float,
+                     completed: bool) -> dict:
+    from stewartd.metrics import run_tracking_summary
+
+    table = np.load(path, mmap_mode="r")
+    try:
+        return run_tracking_summary(name, excited_axes, table[:k, 0], table[:k, 1:7], table[:k, 7:13],
+                                    end_s, completed)
+    finally:
+        del table
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
 
 
 @dataclass(frozen=True)
@@ -104,6 +133,17 @@ class InlinePlanner:
         self.rig = rig
         self._next = 1
         self._done: list[PlanResult] = []
+        self._summaries: list[tuple[int, dict]] = []
+
+    def summarise(self, path: str, k: int, name: str, excited_axes: dict, end_s: float,
+                  completed: bool) -> int:
+        ticket = self._next
+        self._next += 1
+        self._summaries.append((ticket, summarise_record(path, k, name, excited_axes, end_s, completed)))
+        return ticket
+
+    def poll_summary(self) -> tuple[int, dict] | None:
+        return self._summaries.pop(0) if self._summaries else None
 
     def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
         ticket = self._next
@@ -141,7 +181,14 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
             return  # the daemon is gone
         if request is None:
             return
-        ticket, profile, internal, controller_name = request
+        if request[0] == "summary":
+            _, ticket, args = request
+            try:
+                conn.send(("summary", ticket, summarise_record(*args)))
+            except Exception as err:  # noqa: BLE001 (the daemon must get an answer)
+                conn.send(("summary", ticket, {"note": f"no summary: {type(err).__name__}: {err}"}))
+            continue
+        _, ticket, profile, internal, controller_name = request
         traj, design, error = _plan(rig, ticket, profile, internal, controller_name)
         path = None
         if traj is not None:
@@ -152,7 +199,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
             fd, path = tempfile.mkstemp(prefix="stewartd-plan-", suffix=".npy", dir=_shm_dir())
             with os.fdopen(fd, "wb") as fh:
                 np.save(fh, table)
-        conn.send((ticket, path, design, error))
+        conn.send(("plan", ticket, path, design, error))
 
 
 def _mapped_trajectory(path: str) -> LegTrajectory:
@@ -178,34 +225,55 @@ class ProcessPlanner:
         self._proc.start()
         child.close()
         self._next = 1
+        self._plans: list[tuple] = []
+        self._summaries: list[tuple[int, dict]] = []
 
-    def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
+    def _send(self, message) -> int:
         ticket = self._next
         self._next += 1
         try:
-            self._conn.send((ticket, profile, internal, design_for))
+            self._conn.send(message(ticket))
         except (OSError, ValueError) as err:
             raise PlanRefused(f"the planning process is not available ({err})") from None
         return ticket
 
-    def poll(self) -> PlanResult | None:
-        """The next answer, or None (never blocks)."""
+    def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
+        return self._send(lambda t: ("plan", t, profile, internal, design_for))
+
+    def summarise(self, path: str, k: int, name: str, excited_axes: dict, end_s: float,
+                  completed: bool) -> int:
+        return self._send(lambda t: ("summary", t, (path, k, name, excited_axes, end_s, completed)))
+
+    def _drain(self, timeout_s: float = 0.0) -> None:
         try:
-            if not self._conn.poll(0):
-                if not self._proc.is_alive():
-                    raise PlanRefused("the planning process has died")
-                return None
-            ticket, path, design, error = self._conn.recv()
+            while self._conn.poll(timeout_s):
+                message = self._conn.recv()
+                (self._plans if message[0] == "plan" else self._summaries).append(message[1:])
+                timeout_s = 0.0
         except (EOFError, OSError) as err:
             raise PlanRefused(f"the planning process is not available ({err})") from None
+        if not self._proc.is_alive() and not self._plans and not self._summaries:
+            raise PlanRefused("the planning process has died")
+
+    def poll(self) -> PlanResult | None:
+        """The next plan, or None (never blocks)."""
+        self._drain()
+        if not self._plans:
+            return None
+        ticket, path, design, error = self._plans.pop(0)
         traj = _mapped_trajectory(path) if path is not None else None
         return PlanResult(ticket, traj, design, error)
 
+    def poll_summary(self) -> tuple[int, dict] | None:
+        """The next run summary ``(ticket, summary)``, or None (never blocks)."""
+        self._drain()
+        return self._summaries.pop(0) if self._summaries else None
+
     def wait(self, timeout_s: float = 30.0) -> PlanResult | None:
-        """Block for the next answer (tests, and start-up)."""
-        if self._conn.poll(timeout_s):
-            return self.poll()
-        return None
+        """Block for the next plan (tests)."""
+        if not self._plans:
+            self._drain(timeout_s)
+        return self.poll()
 
     def close(self) -> None:
         try:

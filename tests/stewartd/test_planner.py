@@ -75,3 +75,33 @@ def test_the_loop_holds_while_the_process_plans(motion_bed, process_planner):
     # stop cancels: a late answer to a cancelled plan is ignored
     loop.stop()
     assert not loop.busy and loop.state is State.ENGAGED
+
+
+def test_run_summaries_are_made_by_the_process(process_planner):
+    """The end of a run: the record in shared memory, summarised in the planning process, with
+    the amplitude error and lag of a hand-made response (0.9 x the command, 10 deg late)."""
+    import os
+
+    from stewartd.planner import run_record
+
+    n = 20001
+    path, table = run_record(n)
+    t = np.arange(n) * 1e-3
+    w = 2 * np.pi * 0.2
+    table[:, 0] = t
+    table[:, 1:13] = 0.0
+    table[:, 4] = 0.05 * np.sin(w * t)  # roll command (rad)
+    table[:, 10] = 0.9 * 0.05 * np.sin(w * t - np.radians(10))
+    table.flush()
+    del table
+    ticket = process_planner.summarise(path, n, "hand", {"roll": [0.2]}, 20.0, True)
+    got = None
+    for _ in range(600):
+        got = process_planner.poll_summary()
+        if got is not None:
+            break
+        process_planner._drain(0.1)
+    assert got is not None and got[0] == ticket
+    roll = got[1]["axes"]["roll"]
+    assert abs(roll["amplitude_error"][0] - 0.1) < 1e-6 and abs(roll["phase_lag_deg"][0] - 10) < 1e-6
+    assert not os.path.exists(path)  # the record is removed once summarised
