@@ -112,10 +112,11 @@ class Board(ABC):
     def read(self) -> ADSample:
         """Read every AD channel. Raises :class:`BoardStateError` unless INACTIVE or ACTIVE, and
         :class:`BoardIOError` if the backend returns the wrong number of channels or NaN."""
-        if self.state not in (BoardState.INACTIVE, BoardState.ACTIVE):
+        state = self.state
+        if state is not _ACTIVE and state is not _INACTIVE:
             raise BoardStateError(f"{self.name}: read() needs INACTIVE or ACTIVE, board is {self.state.name}")
         time_s, volts = self._read()
-        if volts.shape != (self.channels,) or not np.all(np.isfinite(volts)):
+        if volts.shape != (self.channels,) or not _all_finite(volts):
             raise BoardIOError(f"{self.name}: the board returned {volts.shape} channels or "
                                f"non-finite values; {self.channels} finite volts expected")
         return ADSample(float(time_s), volts)
@@ -123,7 +124,7 @@ class Board(ABC):
     def write(self, valve_v, dump_open: bool = False) -> np.ndarray:
         """Write six valve voltages (clipped to the DA range) and the dump valve. Returns the
         volts written. A malformed command nulls the valves, then raises BoardValueError."""
-        if self.state is not BoardState.ACTIVE:
+        if self.state is not _ACTIVE:
             raise BoardStateError(f"{self.name}: write() needs ACTIVE, board is {self.state.name}")
         v = self._as_volts(valve_v)
         if v is None:
@@ -131,7 +132,8 @@ class Board(ABC):
             self._write(self._null, bool(dump_open))
             raise BoardValueError(f"{self.name}: valve command must be six finite volts, got "
                                   f"{valve_v!r}; valves nulled")
-        v = np.clip(v, self._da_lo, self._da_hi)
+        v = _maximum(v, self._da_lo)  # np.clip(v, lo, hi) without np.clip's overhead
+        _minimum(v, self._da_hi, out=v)
         self._write(v, bool(dump_open))
         self.writes += 1
         return v
@@ -150,8 +152,7 @@ class Board(ABC):
                 v = raw.astype(np.float64)
             except (TypeError, ValueError):
                 return None
-        # max/min are NaN if any entry is; unlike a sum of squares they cannot overflow
-        if v.shape != (6,) or not (math.isfinite(v.max()) and math.isfinite(v.min())):
+        if v.shape != (6,) or not all(map(math.isfinite, v.tolist())):
             return None
         return v
 
@@ -170,3 +171,18 @@ class Board(ABC):
 
     def _close(self) -> None:
         """Release the device. Default: nothing."""
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    """Every entry finite. For float64 (every backend's case) the Python floats are checked:
+    cheaper than ``np.isfinite(a).all()`` on a few channels, and raises no floating-point flag."""
+    if a.dtype == np.float64:
+        return all(map(math.isfinite, a.tolist()))
+    return bool(np.isfinite(a).all())
+
+
+_maximum = np.maximum
+_minimum = np.minimum
+# the I/O paths test the state by identity against these (an Enum attribute lookup is slower)
+_ACTIVE = BoardState.ACTIVE
+_INACTIVE = BoardState.INACTIVE

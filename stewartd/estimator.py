@@ -42,6 +42,7 @@ class VelocityEstimator:
         E = expm(big)
         self._phi = E[:2, :2].copy()
         self._gamma = E[:2, 2].copy()
+        self._gamma_col = self._gamma[:, None].copy()  # (2, 1): gamma y^T without np.outer
         self._x = np.zeros((2, 6))
         self._prev = None
         self.velocity_m_s = np.zeros(6)
@@ -59,8 +60,9 @@ class VelocityEstimator:
         if self.kind == "raw-difference":
             self.velocity_m_s[:] = (y - self._prev) / self.dt_s
         else:
-            x = self._x
-            self._x = self._phi @ x + np.outer(self._gamma, y)
-            self.velocity_m_s[:] = self._x[1]
+            x = self._phi @ self._x
+            x += self._gamma_col * y  # np.outer(gamma, y), the same products
+            self._x = x
+            self.velocity_m_s[:] = x[1]
         self._prev[:] = y
         return self.velocity_m_s

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from stewartd.errors import ForwardKinematicsError, SingularPoseError
 from stewartd.geometry import (
@@ -41,6 +42,10 @@ if TYPE_CHECKING:
 # Newton steps are capped to keep a far guess from jumping to another assembly mode of the
 # platform (m for translation, rad for rotation; larger steps are scaled down, not refused).
 _MAX_STEP = np.array([0.1, 0.1, 0.1, 0.2, 0.2, 0.2])
+_INF = math.inf
+_dot = np.dot  # for the small products of the hot path: less overhead than matmul
+_ONES3 = np.ones(3)
+_ONES3.flags.writeable = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,7 +70,9 @@ class KinematicsSolver:
     """Kinematics of one rig, with the joint data laid out for speed.
 
     Build it once per rig (``rig.solver`` does); it holds no per-call state except the result of
-    the last forward solve (``last``), which the control loop's monitoring reads.
+    the last forward solve (``last``), which the control loop's monitoring reads, and that
+    solve's final evaluation, which the next warm-started solve starts from (it changes no
+    answer, see :meth:`solve_forward`).
     """
 
     def __init__(self, rig: "RigConfig"):
@@ -80,6 +87,15 @@ class KinematicsSolver:
         self.neutral_pose = np.zeros(6)
         self.neutral_pose.flags.writeable = False
         self.last: ForwardResult | None = None
+        # Forward kinematics' fast path. With M = [R | D | I] (3, 7) and Pbig = [P; 1; offset]
+        # (7, 6), the leg vectors are l = M @ Pbig, and the outer products l_ji P_mi that J
+        # needs are X = M @ Qc with the constant Qc[c, 6 m + i] = Pbig[c, i] P[m, i] (7, 18).
+        self._fk_points = np.ascontiguousarray(
+            np.vstack([self.platform_m, np.ones((1, 6)), self._offset]))  # Pbig (7, 6)
+        self._fk_outer = np.ascontiguousarray(
+            (self._fk_points[:, None, :] * self.platform_m[None, :, :]).reshape(7, 18))  # Qc
+        # the last solve's final iterate (a list) and its evaluation (see _fk_legs)
+        self._memo: tuple[list, tuple] | None = None
 
     # -- single pose -----------------------------------------------------------------------
 
@@ -152,6 +168,30 @@ class KinematicsSolver:
         JdT[3:] = (W1 * n_dot + dW1 * n).sum(axis=1)
         return y, self._jacobian_from(n, W), JdT.T
 
+    def _fk_legs(self, q: list) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray]:
+        """At pose ``q`` (a list): the trig of the angles, M = [R | D | I] (3, 7), a (6, 6)
+        buffer whose rows 0-2 hold the leg vectors l = M @ Pbig (rows 3-5 are for
+        :meth:`_fk_jacobian_t`), and the leg lengths y (6,)."""
+        u, v, w, a, b, g = q
+        trig = (math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(g), math.sin(g))
+        r = rotation_entries(*trig)
+        M = np.array([r[0], r[1], r[2], u, 1.0, 0.0, 0.0,
+                      r[3], r[4], r[5], v, 0.0, 1.0, 0.0,
+                      r[6], r[7], r[8], w, 0.0, 0.0, 1.0]).reshape(3, 7)
+        buf = np.empty((6, 6))
+        l = _dot(M, self._fk_points, out=buf[:3])
+        return trig, M, buf, np.sqrt(_dot(_ONES3, l * l))
+
+    def _fk_jacobian_t(self, trig: tuple, M: np.ndarray, buf: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """J^T (6, 6) at the pose of :meth:`_fk_legs`. Row k of the rotational part is
+        ``n_i . (dR_k P_i) = (1 / y_i) sum_jm dR_k[j, m] l_ji P_mi``: the (3, 9) derivative
+        entries times the outer products X = M @ Qc (rows 3 j + m); then every row is divided
+        by y (the same J as :meth:`jacobian`, to rounding)."""
+        X = _dot(M, self._fk_outer)  # (3, 18) = [j, (m, i)]
+        _dot(np.array(rotation_derivative_entries(*trig)).reshape(3, 9), X.reshape(9, 6),
+             out=buf[3:])
+        return buf / y
+
     def solve_forward(self, lengths, guess=None) -> ForwardResult:
         """Newton-Raphson on ``f(q) = y(q) - lengths = 0`` from ``guess`` (default: neutral).
 
@@ -163,19 +203,36 @@ class KinematicsSolver:
         Stops when ``|f|_2 <= fk_tolerance_m`` (so every leg is within it), after
         ``fk_max_iterations`` updates, or when J is singular. Never raises for a failed solve:
         the result says so and carries the last iterate.
+
+        Cost (the monitoring FK of every control cycle, warm-started from the last pose): the
+        solver keeps its evaluation (leg vectors and lengths) of the last solve's final
+        iterate, so a guess equal to that pose (the loop's warm start) needs no evaluation, and
+        when the lengths have not changed either (the quantised LVDTs often do not: about 40 %
+        of the cycles on paper-angular) the solve is one residual; J is formed only where
+        another step is needed, never at the final iterate; the linear solve is LAPACK's dgesv
+        called directly (numpy's ``linalg.solve`` is the same routine behind 3 us of checks).
+        None of this changes an iterate: a stored evaluation is the one that would be
+        recomputed.
         """
         target = np.asarray(lengths, dtype=float)
-        # min() is NaN when any entry is, and NaN > 0 is False; max() catches +inf.
-        if target.shape != (6,) or not (target.min() > 0 and math.isfinite(target.max())):
+        t_l = target.tolist() if target.shape == (6,) else None
+        # six finite positive numbers; the sum is NaN when any entry is
+        if t_l is None or not (min(t_l) > 0.0 and max(t_l) < _INF and sum(t_l) == sum(t_l)):
             result = ForwardResult(np.full(6, np.nan), 0, math.inf, False,
                                    f"leg lengths must be six finite positive numbers, got {target!r}")
             self.last = result
             return result
         q = self.neutral_pose if guess is None else np.asarray(guess, dtype=float)
-        if q.shape != (6,) or not (math.isfinite(q.max()) and math.isfinite(q.min())):
-            q = self.neutral_pose  # a useless guess: start from neutral (q is never modified)
+        q_l = q.tolist() if q.shape == (6,) else None
+        memo = self._memo
+        if memo is not None and memo[0] == q_l:  # a pose in the memo is finite
+            trig, M, buf, y = memo[1]  # y(q) from the last solve's final iterate
+        else:
+            if q_l is None or not (max(q_l) < _INF and min(q_l) > -_INF and sum(q_l) == sum(q_l)):
+                q = self.neutral_pose  # a useless guess: start from neutral (q is never modified)
+                q_l = [0.0] * 6
+            trig, M, buf, y = self._fk_legs(q_l)
         tol2 = self.tolerance_m**2
-        y, n, W = self._legs_with_derivatives(q)
         r = y - target
         rr = float(r @ r)
         it = 0
@@ -184,31 +241,31 @@ class KinematicsSolver:
             if it >= self.max_iterations:
                 reason = f"no convergence in {it} iterations"
                 break
-            try:
-                dq = np.linalg.solve(self._jacobian_from(n, W), r)
-            except np.linalg.LinAlgError:
+            lu_piv_dq_info = _dgesv(self._fk_jacobian_t(trig, M, buf, y).T, r)
+            if lu_piv_dq_info[3] != 0:
                 reason = "the Jacobian is singular at the iterate"
                 break
+            dq = lu_piv_dq_info[2]
             if rr > 1e-6:  # only a residual above 1 mm can ask for a step near the cap
                 worst = float(np.max(np.abs(dq) / _MAX_STEP))
                 if worst > 1.0:
                     dq /= worst
             q_new = q - dq
-            y, n, W = self._legs_with_derivatives(q_new)
-            r_new = y - target
+            trig_new, M_new, buf_new, y_new = self._fk_legs(q_new.tolist())
+            r_new = y_new - target
             rr_new = float(r_new @ r_new)
             halvings = 0
             while not rr_new < rr and halvings < 12:  # also catches NaN
                 dq *= 0.5
                 halvings += 1
                 q_new = q - dq
-                y, n, W = self._legs_with_derivatives(q_new)
-                r_new = y - target
+                trig_new, M_new, buf_new, y_new = self._fk_legs(q_new.tolist())
+                r_new = y_new - target
                 rr_new = float(r_new @ r_new)
             if not rr_new < rr:
                 reason = "no step reduces the residual"
                 break
-            q, r, rr = q_new, r_new, rr_new
+            q, r, rr, trig, M, buf, y = q_new, r_new, rr_new, trig_new, M_new, buf_new, y_new
             it += 1
         if it == 0:
             q = q.copy()  # never hand back the caller's guess or the shared neutral pose
@@ -217,6 +274,9 @@ class KinematicsSolver:
             reason = "the residual is not finite"
         result = ForwardResult(q, it, math.sqrt(rr) if rr == rr else math.inf, converged, reason)
         self.last = result
+        # the evaluation at q: M, l (buf[:3]) and y are never modified after this (buf[3:] is
+        # rewritten, to the same values, if J is formed at q)
+        self._memo = (q.tolist(), (trig, M, buf, y))
         return result
 
     # -- many poses --------------------------------------------------------------------------

@@ -52,6 +52,11 @@ class State(str, Enum):
 
 
 STATE_CODES = {s: i for i, s in enumerate(State)}
+# the cycle's state tests: identity against module constants (an Enum attribute lookup costs
+# about 0.1 us, a membership test in a tuple of str-Enum members 0.3 us)
+_OFF, _STANDBY, _ENGAGING, _ENGAGED = State.OFF, State.STANDBY, State.ENGAGING, State.ENGAGED
+_PARKING, _FAULT, _ESTOP = State.PARKING, State.FAULT, State.ESTOP
+_STOP = Reaction.STOP
 _FAULT_BITS = {code: i for i, code in enumerate(FAULT_CODES)}
 
 
@@ -385,36 +390,45 @@ class ControlLoop:
                 self._pending = None
             if result is not None:
                 self._take_plan(result)
-        sample_ad = self.board.read()
-        self.t_s = sample_ad.time_s
+        board = self.board
+        sample_ad = board.read()
+        self.t_s = t_s = sample_ad.time_s
         v = sample_ad.volts
-        y = self.channels.leg_lengths_m(v)
+        channels = self.channels
+        y = channels.leg_lengths_m(v)
         self.y_m[:] = y
-        self.pressures_pa[:] = self.channels.pressures_pa(v)
+        pressures = self.pressures_pa
+        pressures[:] = channels.pressures_pa(v)
         yd = self.estimator.update(y)
         self.y_dot[:] = yd
         fk = self.rig.solver.solve_forward(y, self._fk_guess)
-        if fk.converged:
+        fk_ok = fk.converged
+        if fk_ok:
             self.pose_meas[:] = fk.pose
             self._fk_guess = fk.pose
         state = self.state
-        controlling = state in (State.ENGAGING, State.ENGAGED, State.PARKING) or (
-            state is State.FAULT and self.fault is not None and self.fault.reaction < Reaction.STOP)
+        fault_now = self.fault
+        controlling = (state is _ENGAGED or state is _ENGAGING or state is _PARKING or (
+            state is _FAULT and fault_now is not None and fault_now.reaction < _STOP))
         # setpoint of this cycle
         y_d = yd_d = ydd_d = None
         if controlling:
-            if self._traj is not None:
-                k = min(self._k, len(self._traj) - 1)
-                y_d, yd_d, ydd_d = self._traj.y_d[k], self._traj.yd_d[k], self._traj.ydd_d[k]
-                self.pose_cmd[:] = self._traj.pose[k]
+            traj = self._traj
+            if traj is not None:
+                n = len(traj)
+                k = self._k
+                if k >= n:
+                    k = n - 1
+                y_d, yd_d, ydd_d = traj.y_d[k], traj.yd_d[k], traj.ydd_d[k]
+                self.pose_cmd[:] = traj.pose[k]
                 self._k += 1
-                if self._k >= len(self._traj):
-                    self._hold_y = self._traj.y_d[-1].copy()
+                if self._k >= n:
+                    self._hold_y = traj.y_d[-1].copy()
                     after = self._after
                     self._traj = None
-                    if state is State.FAULT:
+                    if state is _FAULT:
                         # a fault's park (or fade) is done: stay latched; parked means null
-                        self._parked_in_fault = after is State.STANDBY or self._parked_in_fault
+                        self._parked_in_fault = after is _STANDBY or self._parked_in_fault
                     elif after is not None:
                         self.state = after
             else:
@@ -423,37 +437,42 @@ class ControlLoop:
             if self._y_sp is None:
                 self._y_sp = y.copy()
             self._y_sp = self.supervisor.limit_setpoint(y_d, self._y_sp)
-        moving = controlling and self.state is not State.STANDBY
+        state = self.state
+        moving = controlling and state is not _STANDBY
         fault = self.supervisor.check_cycle(
-            self.t_s, v, y, yd, self.pressures_pa, self.pose_meas if fk.converged else None,
-            fk.converged, fk.reason, self.pose_cmd if moving else None,
+            t_s, v, y, yd, pressures, self.pose_meas if fk_ok else None,
+            fk_ok, fk.reason, self.pose_cmd if moving else None,
             self.controller.saturated,
             missed_streak, moving,
-            watch_host=self.streaming and self.state is State.ENGAGED and not self.busy,
+            watch_host=self.streaming and state is _ENGAGED and not self.busy,
             y_cmd=self._y_sp if controlling else None)
-        if fault is not None and self.state not in (State.FAULT, State.ESTOP):
-            self._latch(fault)
-        elif fault is not None and self.fault is not None and fault.reaction > self.fault.reaction:
-            self._latch(fault)
+        if fault is not None:
+            if state is not _FAULT and state is not _ESTOP:
+                self._latch(fault)
+            elif self.fault is not None and fault.reaction > self.fault.reaction:
+                self._latch(fault)
+            state = self.state
         # output
-        null = self.state in (State.OFF, State.STANDBY, State.ESTOP) or (
-            self.state is State.FAULT and (self._parked_in_fault or self.fault is None
-                                           or self.fault.reaction >= Reaction.STOP))
+        null = state is _OFF or state is _STANDBY or state is _ESTOP or (
+            state is _FAULT and (self._parked_in_fault or self.fault is None
+                                 or self.fault.reaction >= _STOP))
         if controlling and not null:
-            volts = self.controller.update(y, yd, self._y_sp, yd_d, ydd_d)
-            if self.controller.nonfinite_cycles and not np.all(np.isfinite(volts)):
-                self._latch(make_fault("controller_nonfinite", self.t_s))
+            controller = self.controller
+            volts = controller.update(y, yd, self._y_sp, yd_d, ydd_d)
+            if controller.nonfinite_cycles and not np.all(np.isfinite(volts)):
+                self._latch(make_fault("controller_nonfinite", t_s))
                 volts = self._zero
         else:
             volts = self._zero
-        if self.state is State.OFF:
+        if self.state is _OFF:
             self._good = self._good + 1 if fault is None else 0
             if self._good >= self._good_needed:
-                self.state = State.STANDBY
-        self.volts[:] = volts
-        self.board.write(self.volts, self.dump_open)
+                self.state = _STANDBY
+        out = self.volts
+        out[:] = volts
+        board.write(out, self.dump_open)
         self.cycles += 1
-        return CycleOutput(self.volts, self.dump_open)
+        return CycleOutput(out, self.dump_open)
 
     @property
     def fault_mask(self) -> int:

@@ -7,12 +7,12 @@ workspace margin, against leg speed and acceleration limits (:func:`check_move`,
 (:meth:`Supervisor.limit_setpoint`), so even a jump that slipped through cannot reach the
 valves as a step.
 
-Measured side (:meth:`Supervisor.check_cycle`, once per cycle; a handful of small numpy
-temporaries, no Python objects in the healthy path): leg within a margin of a cushion; pose angles beyond their limits (FK of the
-measured legs); leg speed; chamber and supply pressure limits; sensor plausibility (LVDT at an
-AD rail, a frozen channel, an impossible rate of change); FK failing to converge; controller
-saturated too long; a streak of missed deadlines; commanded and measured pose diverging; host
-command timeout.
+Measured side (:meth:`Supervisor.check_cycle`, once per cycle; in the healthy path one minimum
+or maximum per quantity on Python floats, no numpy temporaries, no fault objects): leg within a
+margin of a cushion; pose angles beyond their limits (FK of the measured legs); leg speed;
+chamber and supply pressure limits; sensor plausibility (LVDT at an AD rail, a frozen channel,
+an impossible rate of change); FK failing to converge; controller saturated too long; a streak
+of missed deadlines; commanded and measured pose diverging; host command timeout.
 
 Each fault has a code, a message an operator understands, the values that tripped it and a
 reaction: ``hold`` (stop following commands, keep regulating where the platform is), ``park``
@@ -138,14 +138,14 @@ class Supervisor:
         self.rail_lo_v = io.ad_range_v[0]
         self.rail_hi_v = io.ad_range_v[0] + (2**io.ad_bits - 1) * io.ad_step_v
         self.rail_tol_v = 0.5 * io.ad_step_v
-        self._prev_y = None
-        self._unchanged_s = np.zeros(6)
+        self._prev_y: list | None = None  # last lengths (floats)
+        self._unchanged_s = [0.0] * 6  # per leg: time asked for travel without a change
         self._saturated_s = 0.0
         self._since_host_s = 0.0
         self._max_jump_m = rig.supervisor.max_jump_m
         self._frozen_travel_m = 3 * rig.legs.stroke_m / 2**io.ad_bits * (
             (io.ad_range_v[1] - io.ad_range_v[0]) / (io.lvdt_range_v[1] - io.lvdt_range_v[0]))
-        self._y_cmd_at_change = np.zeros(6)
+        self._y_cmd_at_change = [0.0] * 6  # per leg: the command when its channel last changed
         self._was_moving = False
         self.history: list[Fault] = []
         self._last_code: str | None = None
@@ -161,7 +161,7 @@ class Supervisor:
     def reset_timers(self) -> None:
         self._was_moving = False
         self._prev_y = None
-        self._unchanged_s[:] = 0.0
+        self._unchanged_s = [0.0] * 6
         self._saturated_s = 0.0
         self._since_host_s = 0.0
 
@@ -169,103 +169,187 @@ class Supervisor:
         """The desired leg lengths of this cycle, moved at most ``max_leg_speed * dt`` from the
         previous setpoint on each leg (a jump in the command becomes a ramp)."""
         step = self.limits.max_leg_speed_m_s * self.dt_s
-        return y_prev + np.clip(y_new - y_prev, -step, step)
+        d = y_new - y_prev
+        _maximum(d, -step, out=d)  # np.clip(d, -step, step), without np.clip's overhead
+        _minimum(d, step, out=d)
+        return y_prev + d
 
     def check_cycle(self, t_s: float, volts: np.ndarray, y_m: np.ndarray, y_dot: np.ndarray,
                     pressures_pa: np.ndarray, pose_meas: np.ndarray | None, fk_ok: bool,
                     fk_reason: str, pose_cmd: np.ndarray | None, saturated: bool,
                     missed_streak: int, moving: bool, watch_host: bool,
                     y_cmd: np.ndarray | None = None) -> Fault | None:
-        """All measured-side checks of one cycle. Returns the most severe fault, or None."""
+        """All measured-side checks of one cycle. Returns the most severe fault, or None.
+
+        Each check compares one aggregate (a minimum or a maximum) with its threshold and goes
+        into the detail (which leg, the fault and its message, with numpy as before) only when
+        the threshold is crossed. The six or fourteen numbers of a check are Python floats here
+        (one ``tolist`` per input): on so few, ``min``/``max`` and a loop over the legs cost
+        less than numpy reductions (about 0.7 us each). Every aggregate decides exactly as the
+        elementwise numpy test it stands for: rounding is monotone, so ``min(y) - lo`` is the
+        least of ``y - lo``, and NaN is treated as numpy treats it (see the comments)."""
         lim = self.limits
         worst: Fault | None = None
-
-        def consider(f: Fault):
-            nonlocal worst
-            if worst is None or f.reaction > worst.reaction:
-                worst = f
-
         lv = volts[:6]
-        rail = self.railed(volts)
-        if rail.any():
-            i = int(np.argmax(rail))
-            consider(make_fault("sensor_rail", t_s, leg=i + 1, volts=float(lv[i])))
-        if self._prev_y is not None:
-            jump = np.abs(y_m - self._prev_y)
-            if jump.max() > self._max_jump_m:
-                i = int(np.argmax(jump))
-                consider(make_fault("sensor_rate", t_s, leg=i + 1, jump_mm=float(jump[i] * 1e3),
-                                    limit_mm=self._max_jump_m * 1e3))
-            if moving and y_cmd is not None and not self._was_moving:
-                self._y_cmd_at_change = np.array(y_cmd, dtype=float)
-                self._unchanged_s[:] = 0.0
-            if moving and y_cmd is not None:
-                # frozen: the channel has not changed while the command moved its leg by more
-                # than three LVDT steps since the channel last changed
-                changed = jump != 0.0
-                self._y_cmd_at_change = np.where(changed, y_cmd, self._y_cmd_at_change)
-                self._unchanged_s = np.where(changed, 0.0, self._unchanged_s + self.dt_s)
-                asked = np.abs(y_cmd - self._y_cmd_at_change) > self._frozen_travel_m
-                stuck = asked & (self._unchanged_s > lim.frozen_s)
-                if stuck.any():
-                    i = int(np.argmax(stuck))
-                    consider(make_fault("sensor_frozen", t_s, leg=i + 1, seconds=float(self._unchanged_s[i])))
-            else:
-                self._unchanged_s[:] = 0.0
-                if y_cmd is not None:
-                    self._y_cmd_at_change = np.array(y_cmd, dtype=float)
-            self._prev_y[:] = y_m
+        lvl = lv.tolist()
+        # any channel at a rail <=> the lowest at the low rail or the highest at the high one.
+        # Python's min and max skip NaN unless it comes first (then numpy's NaN-skipping
+        # reductions decide), as railed()'s elementwise comparisons skip NaN.
+        lo_rail, hi_rail = self.rail_lo_v + self.rail_tol_v, self.rail_hi_v - self.rail_tol_v
+        if lvl[0] == lvl[0]:
+            rail_any = min(lvl) <= lo_rail or max(lvl) >= hi_rail
         else:
-            self._prev_y = np.array(y_m, dtype=float)
-            if y_cmd is not None:
-                self._y_cmd_at_change = np.array(y_cmd, dtype=float)
-        self._was_moving = moving and y_cmd is not None
-        margin = np.minimum(y_m - self.lo_m, self.hi_m - y_m)
-        if moving and margin.min() < lim.cushion_margin_m and not rail.any():
+            rail_any = bool(np.fmin.reduce(lv) <= lo_rail or np.fmax.reduce(lv) >= hi_rail)
+        if rail_any:
+            i = int(np.argmax(self.railed(volts)))
+            worst = _worse(worst, make_fault("sensor_rail", t_s, leg=i + 1, volts=float(lv[i])))
+        # Below, "max(x) > limit and not _has_nan(x)" is numpy's "x.max() > limit" (NaN in x:
+        # False): Python's max is NaN or the largest number, and the NaN test runs only when
+        # the limit is crossed.
+        yl = _floats(y_m)
+        prev_y = self._prev_y
+        tracking = moving and y_cmd is not None
+        if prev_y is not None:
+            jump = [abs(a - b) for a, b in zip(yl, prev_y)]
+            if max(jump) > self._max_jump_m and not _has_nan(jump):
+                i = int(np.argmax(jump))
+                worst = _worse(worst, make_fault("sensor_rate", t_s, leg=i + 1, jump_mm=float(jump[i] * 1e3),
+                                                 limit_mm=self._max_jump_m * 1e3))
+            if tracking:
+                # frozen: the channel has not changed while the command has asked its leg for
+                # more than three LVDT steps of travel since the channel last changed; the
+                # clock runs only while it is so asked (a leg held still for minutes and then
+                # commanded a small step has not been "frozen" for minutes)
+                yc = _floats(y_cmd)
+                if not self._was_moving:
+                    self._y_cmd_at_change = yc.copy()
+                    self._unchanged_s = [0.0] * 6
+                at_change = self._y_cmd_at_change
+                unchanged = self._unchanged_s
+                dt = self.dt_s
+                travel = self._frozen_travel_m
+                for i in range(6):
+                    if jump[i] != 0.0:  # NaN counts as a change, as in numpy
+                        at_change[i] = yc[i]
+                        unchanged[i] = 0.0
+                    elif abs(yc[i] - at_change[i]) > travel:
+                        unchanged[i] += dt
+                    else:
+                        unchanged[i] = 0.0
+                frozen_s = lim.frozen_s
+                if max(unchanged) > frozen_s:  # no leg can be stuck before that
+                    for i in range(6):
+                        if unchanged[i] > frozen_s:
+                            worst = _worse(worst, make_fault("sensor_frozen", t_s, leg=i + 1,
+                                                             seconds=float(unchanged[i])))
+                            break
+            else:
+                self._unchanged_s = [0.0] * 6
+                if y_cmd is not None:
+                    self._y_cmd_at_change = _floats(y_cmd)
+        elif y_cmd is not None:
+            self._y_cmd_at_change = _floats(y_cmd)
+        self._prev_y = yl
+        self._was_moving = tracking
+        # min over legs of min(y - lo, hi - y) < margin <=> min(y) - lo < margin or
+        # hi - max(y) < margin (rounding is monotone; NaN: no fault)
+        c = lim.cushion_margin_m
+        if (moving and not rail_any and (min(yl) - self.lo_m < c or self.hi_m - max(yl) < c)
+                and not _has_nan(yl)):
+            margin = np.minimum(y_m - self.lo_m, self.hi_m - y_m)
             i = int(np.argmin(margin))
-            consider(make_fault("leg_near_cushion", t_s, leg=i + 1, margin_mm=float(margin[i] * 1e3),
-                                limit_mm=lim.cushion_margin_m * 1e3))
-        speed = np.abs(y_dot)
-        if speed.max() > lim.max_leg_speed_m_s and not rail.any():
+            worst = _worse(worst, make_fault("leg_near_cushion", t_s, leg=i + 1, margin_mm=float(margin[i] * 1e3),
+                                             limit_mm=lim.cushion_margin_m * 1e3))
+        ydl = _floats(y_dot)
+        v_lim = lim.max_leg_speed_m_s
+        # max |y_dot| > limit <=> max y_dot > limit or -min y_dot > limit
+        if (max(ydl) > v_lim or -min(ydl) > v_lim) and not rail_any and not _has_nan(ydl):
+            speed = np.abs(y_dot)
             i = int(np.argmax(speed))
-            consider(make_fault("leg_speed", t_s, leg=i + 1, speed=float(speed[i]), limit=lim.max_leg_speed_m_s))
-        chambers = pressures_pa[:12]
-        if chambers.max() > lim.chamber_max_pa:
+            worst = _worse(worst, make_fault("leg_speed", t_s, leg=i + 1, speed=float(speed[i]),
+                                             limit=lim.max_leg_speed_m_s))
+        pl = _floats(pressures_pa)
+        chamber_l = pl[:12]
+        if max(chamber_l) > lim.chamber_max_pa and not _has_nan(chamber_l):
+            chambers = pressures_pa[:12]
             i = int(np.argmax(chambers))
-            consider(make_fault("chamber_pressure", t_s, chamber=f"{'AB'[i % 2]}{i // 2 + 1}",
-                                bar=float(chambers[i] / 1e5), limit_bar=lim.chamber_max_pa / 1e5))
-        if moving and pressures_pa[12] < lim.supply_min_pa:
-            consider(make_fault("supply_low", t_s, bar=float(pressures_pa[12] / 1e5),
-                                limit_bar=lim.supply_min_pa / 1e5))
+            worst = _worse(worst, make_fault("chamber_pressure", t_s, chamber=f"{'AB'[i % 2]}{i // 2 + 1}",
+                                             bar=float(chambers[i] / 1e5), limit_bar=lim.chamber_max_pa / 1e5))
+        if moving and pl[12] < lim.supply_min_pa:
+            worst = _worse(worst, make_fault("supply_low", t_s, bar=float(pl[12] / 1e5),
+                                             limit_bar=lim.supply_min_pa / 1e5))
         if not fk_ok:
-            consider(make_fault("fk_failed", t_s, reason=fk_reason or "no solution"))
+            worst = _worse(worst, make_fault("fk_failed", t_s, reason=fk_reason or "no solution"))
         elif pose_meas is not None:
-            ang = np.abs(pose_meas[3:])
-            over = ang - self.angle_limits
-            if over.max() > 0:
+            pm = _floats(pose_meas)
+            a, b, g = abs(pm[3]), abs(pm[4]), abs(pm[5])
+            la, lb, lg = self.angle_limits.tolist()
+            # |angle| - limit > 0 <=> |angle| > limit; a NaN angle makes the max NaN: no fault
+            if (a > la or b > lb or g > lg) and a + b + g == a + b + g:
+                over = np.abs(pose_meas[3:]) - self.angle_limits
                 k = int(np.argmax(over))
-                consider(make_fault("angle_limit", t_s, axis=("roll", "pitch", "yaw")[k],
-                                    value_deg=math.degrees(float(pose_meas[3 + k])),
-                                    limit_deg=math.degrees(float(self.angle_limits[k]))))
+                worst = _worse(worst, make_fault("angle_limit", t_s, axis=("roll", "pitch", "yaw")[k],
+                                                 value_deg=math.degrees(float(pose_meas[3 + k])),
+                                                 limit_deg=math.degrees(float(self.angle_limits[k]))))
             if pose_cmd is not None and moving:
-                d_t = float(np.abs(pose_meas[:3] - pose_cmd[:3]).max())
-                d_r = float(np.abs(pose_meas[3:] - pose_cmd[3:]).max())
+                pc = _floats(pose_cmd)
+                e = [abs(x - y) for x, y in zip(pm, pc)]
+                d_t, d_r = max(e[:3]), max(e[3:])
                 if d_t > lim.divergence_m or d_r > lim.divergence_rad:
-                    consider(make_fault("divergence", t_s, error_mm=d_t * 1e3, error_deg=math.degrees(d_r),
-                                        limit_mm=lim.divergence_m * 1e3,
-                                        limit_deg=math.degrees(lim.divergence_rad)))
+                    d_t, d_r = _nanmax(e[:3]), _nanmax(e[3:])  # numpy's max: NaN if any is
+                    if d_t > lim.divergence_m or d_r > lim.divergence_rad:
+                        worst = _worse(worst, make_fault("divergence", t_s, error_mm=d_t * 1e3,
+                                                         error_deg=math.degrees(d_r),
+                                                         limit_mm=lim.divergence_m * 1e3,
+                                                         limit_deg=math.degrees(lim.divergence_rad)))
         self._saturated_s = self._saturated_s + self.dt_s if saturated else 0.0
         if self._saturated_s > lim.saturated_s:
-            consider(make_fault("saturated", t_s, seconds=self._saturated_s, limit_s=lim.saturated_s))
+            worst = _worse(worst, make_fault("saturated", t_s, seconds=self._saturated_s, limit_s=lim.saturated_s))
         if missed_streak > lim.deadline_streak:
-            consider(make_fault("deadline_streak", t_s, streak=missed_streak, limit=lim.deadline_streak))
+            worst = _worse(worst, make_fault("deadline_streak", t_s, streak=missed_streak, limit=lim.deadline_streak))
         if watch_host:
             self._since_host_s += self.dt_s
             if self._since_host_s > lim.host_timeout_s:
-                consider(make_fault("host_timeout", t_s, seconds=self._since_host_s))
+                worst = _worse(worst, make_fault("host_timeout", t_s, seconds=self._since_host_s))
         # the history keeps each episode once, not every cycle it persists (bounded memory)
-        if worst is not None and worst.code != self._last_code:
+        if worst is None:
+            self._last_code = None
+            return None
+        if worst.code != self._last_code:
             self.history.append(worst)
             del self.history[:-self.HISTORY_LEN]
-        self._last_code = worst.code if worst is not None else None
+        self._last_code = worst.code
         return worst
+
+
+_minimum = np.minimum
+_maximum = np.maximum
+_NAN = math.nan
+
+
+def _worse(worst: Fault | None, fault: Fault) -> Fault:
+    """The more severe of two faults (the first one on a tie)."""
+    if worst is None or fault.reaction > worst.reaction:
+        return fault
+    return worst
+
+
+_NDARRAY = np.ndarray
+_F64 = np.dtype(np.float64)
+
+
+def _floats(x) -> list:
+    """The Python floats of a float64 array (anything else is converted first, as numpy's
+    arithmetic on it would)."""
+    if x.__class__ is _NDARRAY and x.dtype is _F64:
+        return x.tolist()
+    return np.asarray(x, dtype=float).tolist()
+
+
+def _has_nan(v: list) -> bool:
+    return any(map(math.isnan, v))
+
+
+def _nanmax(v: list) -> float:
+    """numpy's max of a list: NaN if any entry is."""
+    return _NAN if _has_nan(v) else max(v)

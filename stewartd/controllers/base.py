@@ -48,18 +48,28 @@ class Controller(ABC):
     def update(self, y, y_dot, y_d, y_dot_d, y_ddot_d) -> np.ndarray:
         u = self._force(y, y_dot, y_d, y_dot_d, y_ddot_d)
         self.cycles += 1
-        if not (math.isfinite(u.max()) and math.isfinite(u.min())):
+        u_l = u.tolist()  # six Python floats: cheaper to scan than numpy reductions
+        if not all(map(math.isfinite, u_l)):
             self.nonfinite_cycles += 1
             self.force_n[:] = 0.0
             self.volts[:] = 0.0
             self.saturated = False
             return self.volts
         self.force_n[:] = u
-        v = u / self.force_scale_n_per_v
-        np.clip(v, self._lo, self._hi, out=self.volts)
-        self.saturated = bool(v.max() >= self._hi or v.min() <= self._lo)
+        scale = self.force_scale_n_per_v
+        volts = np.divide(u, scale, out=self.volts)
+        lo, hi = self._lo, self._hi
+        if scale > 0:
+            # dividing by a positive number keeps the order: the extreme volts are the extreme
+            # forces divided, so saturation is known without another pass over the array
+            v_max, v_min = max(u_l) / scale, min(u_l) / scale
+        else:
+            v_max, v_min = volts.max(), volts.min()
+        self.saturated = bool(v_max >= hi or v_min <= lo)
         if self.saturated:
             self.saturated_cycles += 1
+            np.maximum(volts, lo, out=volts)  # clip to the DA range (only a saturated cycle
+            np.minimum(volts, hi, out=volts)  # has anything outside it)
         return self.volts
 
     @property

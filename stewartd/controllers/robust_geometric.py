@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from stewartd.controllers.base import Controller, boundary_layer
 
 
@@ -19,10 +21,18 @@ class RobustGeometricController(Controller):
         super().__init__(rig, design)
         c = rig.controller
         self.kp, self.kv, self.s1, self.eps1 = c.kp_n_m, c.kv_n_s_m, c.s1_per_s, c.eps1
+        self._e = np.zeros(6)
+        self._ed = np.zeros(6)
 
     def _force(self, y, y_dot, y_d, y_dot_d, y_ddot_d):
-        e = y - y_d
-        ed = y_dot - y_dot_d
+        # the same operations as -kp e - kv e_dot + p1(mu1 = (e_dot + s1 e) rho1), in buffers
+        e = np.subtract(y, y_d, out=self._e)
+        ed = np.subtract(y_dot, y_dot_d, out=self._ed)
         rho1 = self.design.rho1(math.sqrt(float(e @ e)), math.sqrt(float(ed @ ed)))
-        mu1 = (ed + self.s1 * e) * rho1
-        return -self.kp * e - self.kv * ed + boundary_layer(mu1, self.eps1, rho1)
+        mu1 = self.s1 * e
+        mu1 += ed
+        mu1 *= rho1
+        u = -self.kp * e
+        u -= self.kv * ed
+        u += boundary_layer(mu1, self.eps1, rho1)
+        return u

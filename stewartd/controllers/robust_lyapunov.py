@@ -27,11 +27,17 @@ class RobustLyapunovController(Controller):
         self.BtP = design.PB.T.copy()  # B_bar^T P (6, 12)
         self.eps = rig.controller.eps
         self._z = np.zeros(12)
+        self._e = self._z[:6]
+        self._ed = self._z[6:]
 
     def _force(self, y, y_dot, y_d, y_dot_d, y_ddot_d):
         z = self._z
-        z[:6] = y - y_d
-        z[6:] = y_dot - y_dot_d
-        rho_bar = self.design.rho_bar(math.sqrt(float(z[6:] @ z[6:])))
-        mu = (self.BtP @ z) * rho_bar
-        return -(self.K @ z) + boundary_layer(mu, self.eps, rho_bar)
+        np.subtract(y, y_d, out=self._e)
+        ed = np.subtract(y_dot, y_dot_d, out=self._ed)
+        rho_bar = self.design.rho_bar(math.sqrt(float(ed @ ed)))
+        mu = self.BtP @ z
+        mu *= rho_bar
+        u = self.K @ z
+        np.negative(u, out=u)
+        u += boundary_layer(mu, self.eps, rho_bar)
+        return u

@@ -374,3 +374,38 @@ def test_sil_watchdog_does_not_trip_while_writes_keep_coming(sil_board, rig):
         sil_board.write(COMMAND_V)
         tick(sil_board)
     assert np.all(sil_board.plant.truth.valve_v != 0.0)
+
+
+class _Stub(Board):
+    """A backend whose read returns whatever the test puts in ``volts``."""
+
+    name = "stub"
+
+    def __init__(self, rig, volts):
+        super().__init__(rig)
+        self.volts = volts
+
+    def _read(self):
+        return 0.0, self.volts
+
+    def _write(self, valve_v, dump_open):
+        pass
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("where", [0, 5, 19])
+def test_read_refuses_a_non_finite_channel_anywhere(motion_bed, bad, where):
+    from hal.base import BoardIOError
+
+    volts = np.linspace(-1.0, 1.0, 20)
+    volts[where] = bad
+    board = _Stub(motion_bed, volts)
+    board.configure()
+    with pytest.raises(BoardIOError, match="non-finite"):
+        board.read()
+    for ok in (np.linspace(-1.0, 1.0, 20), np.arange(20), np.full(20, 1e308), np.zeros(20, np.float32)):
+        board.volts = ok
+        assert board.read().volts is ok
+    board.volts = np.zeros(19)
+    with pytest.raises(BoardIOError, match="channels"):
+        board.read()

@@ -216,3 +216,46 @@ def test_pose_shape_is_checked(motion_bed):
         kin.inverse(motion_bed, [0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match=r"\(N, 6\)"):
         kin.inverse_many(motion_bed, np.zeros(6))
+
+
+def test_fk_fast_path_legs_and_jacobian_match_inverse_and_jacobian(rig):
+    # solve_forward's own evaluation (one product for the legs, one for J's outer products)
+    # against the single-pose IK and J: the same quantities to rounding.
+    solver = rig.solver
+    for q in sample_reachable(rig, 50, seed=5):
+        trig, M, buf, y = solver._fk_legs(q.tolist())
+        np.testing.assert_allclose(y, kin.inverse(rig, q), rtol=0, atol=1e-14)
+        J = solver._fk_jacobian_t(trig, M, buf, y).T
+        np.testing.assert_allclose(J, kin.jacobian(rig, q), rtol=0, atol=1e-13)
+
+
+def test_warm_fk_reuses_the_last_evaluation_without_changing_any_answer(motion_bed):
+    # The loop's pattern: each solve warm-started from the last pose; the lengths quantised, so
+    # often unchanged. A solver that keeps its last evaluation must give exactly what a fresh
+    # solver gives for the same lengths and guess.
+    from stewartd.kinematics import KinematicsSolver
+
+    warm = KinematicsSolver(motion_bed)
+    step = 0.195e-3  # one LVDT step
+    t = np.arange(300) * 1e-3
+    poses = np.outer(np.sin(2 * np.pi * 0.5 * t), [0.02, -0.01, 0.03, 0.05, 0.04, -0.06])
+    poses = np.repeat(poses, 2, axis=0)  # every sample twice: the lengths do not change
+    guess = np.zeros(6)
+    iterations = set()
+    for q in poses:
+        y = np.round(kin.inverse(motion_bed, q) / step) * step
+        fresh = KinematicsSolver(motion_bed).solve_forward(y, guess)
+        got = warm.solve_forward(y, guess)
+        assert got.converged and fresh.converged
+        np.testing.assert_array_equal(got.pose, fresh.pose)
+        assert (got.iterations, got.residual_m, got.reason) == (fresh.iterations, fresh.residual_m, fresh.reason)
+        assert got.pose is not guess
+        iterations.add(got.iterations)
+        guess = got.pose
+    assert 0 in iterations and max(iterations) >= 2  # unchanged lengths and new ones
+    # a caller that changes the pose it was given gets an answer for the changed guess
+    guess[0] += 1e-3
+    got = warm.solve_forward(y, guess)
+    fresh = KinematicsSolver(motion_bed).solve_forward(y, guess)
+    np.testing.assert_array_equal(got.pose, fresh.pose)
+    assert got.iterations == fresh.iterations > 0

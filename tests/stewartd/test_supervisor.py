@@ -135,3 +135,78 @@ def test_setpoint_rate_limit_and_move_check(motion_bed):
     with pytest.raises(CommandRejected, match="finite"):
         check_move(motion_bed, [0, 0, float("nan"), 0, 0, 0])
     check_move(motion_bed, [0, 0, 0.1, 0, 0, 0.1])
+
+
+# The loop never hands the supervisor NaN (the board refuses non-finite volts); these pin its
+# one-aggregate-per-check fast path to the elementwise numpy checks it replaced, NaN included:
+# a numpy max or min with a NaN in it is NaN and trips nothing, an elementwise comparison skips
+# the NaN entry only.
+@pytest.mark.parametrize("nan_at", [0, 3, 5])
+def test_nan_inputs_decide_as_the_elementwise_checks(motion_bed, nan_at):
+    r = motion_bed
+    rail_v = r.io.ad_range_v[0] + 4095 * r.io.ad_step_v
+    other = 1 if nan_at != 1 else 2
+    volts = healthy(r)["volts"]
+    volts[nan_at] = math.nan
+    volts[other] = rail_v
+    assert check(Supervisor(r), volts=volts).code == "sensor_rail"  # elementwise: the rail is seen
+    y_dot = np.zeros(6)
+    y_dot[nan_at], y_dot[other] = math.nan, 0.3
+    assert check(Supervisor(r), y_dot=y_dot) is None  # max |y_dot| is NaN
+    pressures = healthy(r)["pressures_pa"]
+    pressures[nan_at], pressures[other] = math.nan, 200e5
+    assert check(Supervisor(r), pressures_pa=pressures) is None  # max chamber pressure is NaN
+    pose = np.zeros(6)
+    pose[3 + nan_at % 3], pose[3 + (nan_at + 1) % 3] = math.nan, 0.5
+    assert check(Supervisor(r), pose_meas=pose, pose_cmd=None) is None  # max |angle| is NaN
+    pose = np.zeros(6)
+    pose[nan_at % 3], pose[3] = math.nan, 0.1  # translation error NaN, rotation error 0.1 rad
+    f = check(Supervisor(r), pose_meas=pose)
+    assert f.code == "divergence" and math.isnan(f.values["error_mm"])
+    sup = Supervisor(r)
+    check(sup)
+    y = healthy(r)["y_m"]
+    y[nan_at], y[other] = math.nan, y[other] + 0.01
+    assert check(sup, y_m=y, y_cmd=None) is None  # the largest jump is NaN; so is the margin
+
+
+def test_aggregates_decide_at_the_thresholds_exactly(motion_bed):
+    r = motion_bed
+    lim = Supervisor(r).limits
+    for speed, tripped in ((lim.max_leg_speed_m_s, False), (math.nextafter(lim.max_leg_speed_m_s, 1), True)):
+        for sign in (1.0, -1.0):
+            y_dot = np.zeros(6)
+            y_dot[2] = sign * speed
+            f = check(Supervisor(r), y_dot=y_dot)
+            assert (f is not None and f.code == "leg_speed" and f.values["leg"] == 3) is tripped
+    m = lim.cushion_margin_m
+    for y_end, tripped in ((r.legs.min_length_m + m + 1e-9, False), (r.legs.max_length_m - m + 1e-9, True)):
+        y = healthy(r)["y_m"]
+        y[4] = y_end
+        sup = Supervisor(r)
+        check(sup, y_m=y.copy(), y_cmd=y.copy())
+        f = check(sup, y_m=y.copy(), y_cmd=y.copy())
+        assert (f is not None and f.code == "leg_near_cushion" and f.values["leg"] == 5) is tripped
+
+
+def test_a_long_hold_then_a_small_step_is_not_a_frozen_sensor(motion_bed):
+    """Regression: held still for 2 s (no LVDT count changes: legit), then commanded 0.8 mm in
+    two quick steps. The frozen clock starts when the command asks for travel, not when the
+    channel last changed; it fires only if the leg then stays put for frozen_s."""
+    sup = Supervisor(motion_bed)
+    dt = 1.0 / motion_bed.loop.rate_hz
+    base = healthy(motion_bed)["y_m"]
+    t = 0.0
+    for _ in range(2000):  # a 2 s hold at neutral
+        t += dt
+        assert check(sup, y_m=base.copy(), y_cmd=base.copy(), t_s=t) is None
+    cmd = base + 0.0008  # a step past three LVDT steps (0.59 mm)
+    frozen_cycles = int(round(motion_bed.supervisor.frozen_s / dt))
+    faults = []
+    for _ in range(frozen_cycles + 5):  # every leg stays put: after frozen_s, a fault
+        t += dt
+        faults.append(check(sup, y_m=base.copy(), y_cmd=cmd, t_s=t))
+    assert all(f is None for f in faults[:frozen_cycles - 1])
+    fired = [f for f in faults if f is not None]
+    assert fired and fired[0].code == "sensor_frozen"
+    assert fired[0].values["seconds"] == pytest.approx(motion_bed.supervisor.frozen_s, abs=2 * dt)
