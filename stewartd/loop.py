@@ -108,10 +108,15 @@ class ControlLoop:
 
     def __init__(self, rig: "RigConfig", board, controller, estimator: VelocityEstimator | None = None,
                  supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
-                 planner=None):
+                 planner=None, transfer_controller=None):
         self.rig = rig
         self.board = board
         self.controller = controller
+        #: the law for ENGAGING, PARKING and a fault's fade or park, when the configured law
+        #: cannot be designed over the path between the settled pose and neutral (None: the
+        #: configured law does everything)
+        self.transfer_controller = transfer_controller
+        self._active = controller
         self.planner = planner or InlinePlanner(rig)
         self._pending: tuple[int, State, bool] | None = None  # (ticket, after, redesign) being planned
         #: answers to plans (ticket, ok, message, samples, duration_s), for the daemon's replies
@@ -442,7 +447,7 @@ class ControlLoop:
         fault = self.supervisor.check_cycle(
             t_s, v, y, yd, pressures, self.pose_meas if fk_ok else None,
             fk_ok, fk.reason, self.pose_cmd if moving else None,
-            self.controller.saturated,
+            self._active.saturated,
             missed_streak, moving,
             watch_host=self.streaming and state is _ENGAGED and not self.busy,
             y_cmd=self._y_sp if controlling else None)
@@ -458,6 +463,9 @@ class ControlLoop:
                                  or self.fault.reaction >= _STOP))
         if controlling and not null:
             controller = self.controller
+            if self.transfer_controller is not None and state is not _ENGAGED:
+                controller = self.transfer_controller
+            self._active = controller
             volts = controller.update(y, yd, self._y_sp, yd_d, ydd_d)
             if controller.nonfinite_cycles and not np.all(np.isfinite(volts)):
                 self._latch(make_fault("controller_nonfinite", t_s))

@@ -43,6 +43,7 @@ def parse_sil_fault(text: str):
 def build(rig, backend: str, seed: int = 0, faults=()):
     """Board, controller and loop for ``rig`` (the daemon and the tests share this)."""
     import numpy as np
+    import structlog
 
     from hal.registry import open_board
     from stewartd.controllers import controller_class
@@ -57,10 +58,11 @@ def build(rig, backend: str, seed: int = 0, faults=()):
     cls = controller_class(rig.controller.name)
     design = None
     if cls.needs_design:
-        # The daemon's design: the inner 20 % of the pose limits (where Assumption 2 holds on
-        # the reference rigs; over the whole workspace it does not), with the leg speed and
-        # acceleration bounds of its own engage move. Profiles run later are checked against
-        # the workspace limits; a per-profile design on `run` is the next step.
+        # The daemon's standing design (moves, holds, setpoints, engage and park): the inner
+        # 20 % of the pose limits (where Assumption 2 holds on the reference rigs; over the
+        # whole workspace it does not) and the path of its own engage and park between the
+        # settled pose and neutral, with the leg speed and acceleration bounds of that move.
+        # A `run` gets a design of its own profile (stewartd.planner).
         from stewartd.loop import MoveProfile
         from stewartd.trajectory import sample
 
@@ -70,10 +72,25 @@ def build(rig, backend: str, seed: int = 0, faults=()):
                       rig.loop.rate_hz)
         v_max = float(np.linalg.norm(traj.yd_d, axis=1).max())
         a_max = float(np.linalg.norm(traj.ydd_d, axis=1).max())
-        poses = np.concatenate([np.zeros((1, 6)), 0.2 * sample_reachable(rig, 300, seed=0)])
-        design = compute_design(rig, poses=poses, v_max=v_max, a_max=a_max, samples=300,
-                                velocity_samples=200)
-    return ControlLoop(rig, board, cls(rig, design))
+        inner = np.concatenate([np.zeros((1, 6)), 0.2 * sample_reachable(rig, 300, seed=0)])
+        path = traj.pose[:: max(1, len(traj) // 50)]
+        design = compute_design(rig, poses=np.concatenate([inner, path]), v_max=v_max, a_max=a_max,
+                                samples=300, velocity_samples=200)
+        try:
+            controller = cls(rig, design)
+        except ValueError as err:
+            # robust-lyapunov needs Assumption 2, which fails on the way up from the settled
+            # pose (lambda_E 1.86 on the motion bed): PD moves the platform between settled
+            # and neutral, the law (designed for the inner region) does everything engaged
+            design = compute_design(rig, poses=inner, v_max=v_max, a_max=a_max, samples=300,
+                                    velocity_samples=200)
+            structlog.get_logger("stewartd").info(
+                "transfer_controller", law=cls.name, transfer="pd",
+                reason=f"{err}; engage, park and fault moves use pd")
+            return ControlLoop(rig, board, cls(rig, design), transfer_controller=controller_class("pd")(rig))
+    else:
+        controller = cls(rig, design)
+    return ControlLoop(rig, board, controller)
 
 
 def main(argv: list[str] | None = None) -> int:
