@@ -126,6 +126,9 @@ class LoopStats:
                 "lateness_max_s": self.lateness.max}
 
 
+_dma_latency_fd: int | None = None
+
+
 def try_realtime(priority: int, cpu: int | None) -> dict:
     got = {}
     try:
@@ -147,6 +150,16 @@ def try_realtime(priority: int, cpu: int | None) -> dict:
             got["mlockall"] = f"refused ({os.strerror(ctypes.get_errno())})"
     except AttributeError:
         got["mlockall"] = "unavailable"
+    # PM QoS: no deep C-state while the daemon runs (what cyclictest does too): waking from
+    # one costs the cycle tens of microseconds and slows the first microseconds after it.
+    # The request holds while the file stays open (for the life of the process).
+    global _dma_latency_fd
+    try:
+        _dma_latency_fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(_dma_latency_fd, (0).to_bytes(4, "little"))
+        got["cpu_dma_latency"] = "0 us"
+    except OSError as err:
+        got["cpu_dma_latency"] = f"not set ({err.strerror})"
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})

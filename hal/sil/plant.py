@@ -371,6 +371,8 @@ class HydraulicPlant:
                   dt_s / n_sub, self._flow, self._wrench)
         if valve_v is None:
             self._since_update_s += dt_s
+        if self._normal_i >= len(self._normal):
+            self._refill_noise()  # the same draws, in the same order, outside a read
 
     def set_external_wrench(self, wrench) -> None:
         """A constant external load on the platform from now on (a payload shifting, a person
@@ -389,11 +391,15 @@ class HydraulicPlant:
         K.measure(self._state, self._par, self._B, self._P, self._y, self._yd)
         return self._lvdt_offset + self._lvdt_gain * self._y
 
+    def _refill_noise(self) -> None:
+        """The next 1000 reads' noise (40 000 draws: ~0.5 ms, so not inside a read)."""
+        self._normal = self._rng.standard_normal((1000, 40))
+        self._normal_i = 0
+
     def read(self) -> np.ndarray:
         """AD channel voltages (20,): six LVDTs, then A1, B1, ..., A6, B6, supply, return."""
         if self._normal_i >= len(self._normal):
-            self._normal = self._rng.standard_normal((1000, 40))
-            self._normal_i = 0
+            self._refill_noise()  # normally done by step(), outside the reader's cycle
         normal = self._normal[self._normal_i]
         self._normal_i += 1
         burst = self._noise_rms_v if self._noise_until_s > self._state[K.S_T] - 1e-12 else 0.0

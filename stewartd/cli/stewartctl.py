@@ -303,12 +303,22 @@ def _wait(args: argparse.Namespace) -> int:
     wait with a failure (unless that is what was asked for)."""
     import time
 
+    from stewartd.protocol import DaemonNotRunning, call
+
     wanted = {w.strip().upper() for w in args.states.split(",")}
     t_end = time.monotonic() + args.timeout_s
     st = None
     while True:
-        st = _daemon(args, "status")
-        if st is None:
+        try:  # a daemon still starting (no socket yet) is waited for too
+            st = call(args.socket, "status", timeout_s=args.timeout)
+        except DaemonNotRunning as err:
+            if time.monotonic() > t_end:
+                _report(args, "wait", err)
+                return 1
+            time.sleep(0.1)
+            continue
+        except (OSError, RuntimeError) as err:
+            _report(args, "wait", err)
             return 1
         if st["state"] in wanted:
             print(f"wait: state {st['state']}")
