@@ -172,7 +172,16 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
 
     from stewartd.config import parse_rig
 
+    try:
+        os.nice(10)  # below everything interactive; the loop is SCHED_FIFO anyway
+    except OSError:
+        pass
     rig = parse_rig(tomllib.loads(config_text), source)
+    if rig.loop.cpu is not None:  # keep off the loop's core when it has one of its own
+        try:
+            os.sched_setaffinity(0, os.sched_getaffinity(0) - {rig.loop.cpu} or os.sched_getaffinity(0))
+        except OSError:
+            pass
     rig.solver  # noqa: B018 (build the cached solver before the first request)
     while True:
         try:
@@ -222,7 +231,18 @@ class ProcessPlanner:
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_worker, args=(child, config_text, source),
                                  name="stewartd-planner", daemon=True)
-        self._proc.start()
+        # one thread of BLAS in the child: a plan must not spread over the loop's core too
+        threads = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+        saved = {k: os.environ.get(k) for k in threads}
+        os.environ.update({k: "1" for k in threads})
+        try:
+            self._proc.start()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
         child.close()
         self._next = 1
         self._plans: list[tuple] = []
