@@ -604,6 +604,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--unsupervised", action="store_true",
                      help="studies only: no supervisor faults, so an unstable setting runs to the end")
     sim.set_defaults(func=_sim)
+    # --socket and --timeout after the command too (`stewartctl status --socket P`); given
+    # there, they win over the ones before it
+    for name, p in sub.choices.items():
+        if name not in ("config", "design", "sim", "export"):
+            p.add_argument("--socket", default=argparse.SUPPRESS, help="daemon socket")
+            if "--timeout" not in p._option_string_actions:  # wait has a --timeout of its own
+                p.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
+                               help="seconds to wait for the daemon's answer")
     return parser
 
 

@@ -87,6 +87,14 @@ def test_engage_move_refusal_garbage_and_sigterm_park(daemon):
                 s.recv(4096)
             except OSError:
                 pass
+    from stewartd.protocol import Connection, DaemonRefused
+
+    with Connection(str(sock)) as conn:  # an unknown command: an error naming it, nothing else
+        with pytest.raises(DaemonRefused) as info:
+            conn.request("levitate", {"height_m": 1.0})
+        assert info.value.code == "unknown_command" and "levitate" in info.value.message
+    p = ctl(sock, "status", "--json", "--socket", str(sock))  # --socket after the command too
+    assert p.returncode == 0
     st = status(sock)
     assert st["loop"]["cycles"] > before and st["state"] == "ENGAGED"
     # a real move
