@@ -180,6 +180,20 @@ class HydraulicPlant:
         self._normal = np.empty((0, 40))
         self._normal_i = 0
         self._init_state(np.zeros(6) if initial_pose is None else np.asarray(initial_pose, float))
+        self._warm_kernels()
+
+    def _warm_kernels(self) -> None:
+        """Compile (or load from numba's cache) every kernel the control cycle meets, on
+        scratch copies, now: left to the first read and step they cost 0.5-3 s on a cold cache
+        and 5-15 ms on a warm one, inside the daemon's first cycles."""
+        st = self._state.copy()
+        out = np.empty(20)
+        K.da_quantise(np.zeros(6), self._io.copy(), self._valve_v.copy(), self._valve_frac.copy())
+        K.advance(st, self._par.copy(), self._B, self._P, self._valve_frac.copy(), self._stuck.copy(),
+                  1, 1e-6, self._flow.copy(), self._wrench.copy())
+        K.sense(st, self._par, self._B, self._P, self._io, np.zeros(40), 0.0,
+                self._lvdt_break.copy(), self._lvdt_frozen.copy(), out)
+        K.measure(st, self._par, self._B, self._P, self._y.copy(), self._yd.copy())
 
     # -- set-up --------------------------------------------------------------------------------
 
