@@ -298,3 +298,33 @@ def test_socket_mode_from_config_and_unknown_permitted_group_refused(tmp_path):
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=60)
+
+
+def test_realtime_moves_are_planned_off_the_loop_and_answered_with_the_plan(tmp_path):
+    """On the realtime clock the planning process plans; the reply to a move comes when its
+    plan is accepted or refused, so an unreachable pose still fails with its reason and
+    nothing moves (the prototype rig: a 10 s engage)."""
+    sock = tmp_path / "rtp.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/prototype.toml",
+                             "--socket", str(sock), "--clock", "realtime"], cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        assert ctl(sock, "engage").returncode == 0
+        wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 60)
+        # the pose is inside the axis limits but the move is too quick for the legs (0.15 m in
+        # 0.3 s): refused by the trajectory check in the planning process, answered as a refusal
+        p = ctl(sock, "move", "0", "0", "0.15", "0", "0", "0", "--duration", "0.3")
+        assert p.returncode == 1 and "profile refused at t =" in p.stderr, p.stderr
+        assert "acceleration" in p.stderr or "speed" in p.stderr
+        st = status(sock)
+        assert st["state"] == "ENGAGED" and not st["busy"] and abs(st["pose"][2]) < 0.003
+        p = ctl(sock, "move", "0", "0", "0.02", "0", "0", "0", "--duration", "1")
+        assert p.returncode == 0 and "ENGAGED" in p.stdout, p.stderr
+        st = wait_for(sock, lambda st: not st["busy"], 30)
+        assert abs(st["pose"][2] - 0.02) < 0.003 and st["faults"] == []
+        assert ctl(sock, "estop").returncode == 0
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
