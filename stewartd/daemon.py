@@ -247,7 +247,8 @@ class Daemon:
             if cmd == "stats":
                 out = self.stats.as_dict()
                 if args.reset:
-                    self.stats = LoopStats(Histogram(), Histogram())
+                    old = self.stats  # the overrun streak is the supervisor's input: it stays
+                    self.stats = LoopStats(Histogram(), Histogram(), streak=old.streak)
                     log.info("stats_reset", uid=peer.uid)
                 return out
             if cmd == "subscribe":
@@ -292,14 +293,23 @@ class Daemon:
 
     def _plans_answered(self) -> None:
         """Reply to the commands whose plans came back in this cycle."""
-        for ticket, ok, message, samples, duration_s in self.loop.plans_done:
+        loop = self.loop
+        if loop.planner_lost is not None:
+            log.error("planner_lost", reason=loop.planner_lost,
+                      effect="plans are made in the loop from now on (tens of ms each); restart the daemon")
+            loop.planner_lost = None
+        for ticket, ok, message, samples, duration_s in loop.plans_done:
             entry = self._waiting.pop(ticket, None)
-            if entry is None:
-                continue  # the loop's own segments (a fault's park or fade)
+            if entry is None:  # the loop's own segments (engage, park, a fault's fade or park)
+                if not ok and not message.startswith("cancelled"):
+                    log.error("plan_refused", reason=message, state=loop.state.value)
+                continue
             d, cmd, run = entry
+            if ok and loop.trajectory is None:  # accepted, then cut short in the same cycle
+                ok, message = False, "cancelled before it started (stop, fault or reset)"
             if not ok:
                 log.info("command_refused", cmd=cmd, reason=message)
-                self.server.fail(d, "rejected", message)
+                self.server.fail(d, "cancelled" if message.startswith("cancelled") else "rejected", message)
                 continue
             if run is not None:
                 self._begin_run(run)
@@ -478,8 +488,8 @@ class Daemon:
                     if self.loop.state in (State.ENGAGED, State.ENGAGING):
                         try:
                             self.loop.park()
-                        except LoopRefused:
-                            pass
+                        except (LoopRefused, ValueError) as err:  # cannot plan the park: hold
+                            log.error("park_on_stop_refused", reason=str(err))
                 if parking and self.loop.state not in (State.PARKING, State.ENGAGING, State.ENGAGED):
                     break
                 if max_cycles is not None and st.cycles >= max_cycles:

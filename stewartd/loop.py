@@ -112,13 +112,17 @@ class ControlLoop:
         self.rig = rig
         self.board = board
         self.controller = controller
+        self._standing = controller  # the law with its standing design (a run may bring its own)
+        self.planner_lost: str | None = None
+        self._up = False  # reached neutral by an engage (a transfer law stays in charge until then)
         #: the law for ENGAGING, PARKING and a fault's fade or park, when the configured law
         #: cannot be designed over the path between the settled pose and neutral (None: the
         #: configured law does everything)
         self.transfer_controller = transfer_controller
         self._active = controller
         self.planner = planner or InlinePlanner(rig)
-        self._pending: tuple[int, State, bool] | None = None  # (ticket, after, redesign) being planned
+        #: the plan being waited for: (ticket, after, internal, profile, design_for)
+        self._pending: tuple | None = None
         #: answers to plans (ticket, ok, message, samples, duration_s), for the daemon's replies
         self.plans_done: list[tuple[int, bool, str, int, float]] = []
         self.dt_s = 1.0 / rig.loop.rate_hz
@@ -162,9 +166,14 @@ class ControlLoop:
         is returned. With the planning process the request goes out and its ticket is returned:
         the loop holds where it is until the answer comes (:meth:`_take_plan`), and the answer
         lands in :attr:`plans_done`. ``redesign``: the robust law gets bounds for this profile."""
-        design_for = self.controller.name if redesign and self.controller.needs_design else None
-        ticket = self.planner.submit(profile, internal, design_for)
-        self._pending = (ticket, after, internal)
+        design_for = self._standing.name if redesign and self._standing.needs_design else None
+        try:
+            ticket = self.planner.submit(profile, internal, design_for)
+        except PlanRefused as err:  # the planning process is gone: plan here from now on
+            self._planner_lost(str(err))
+            ticket = self.planner.submit(profile, internal, design_for)
+        self._cancel("replaced by a new motion")
+        self._pending = (ticket, after, internal, profile, design_for)
         self._traj = None
         if self.planner.inline:
             result = self.planner.poll()
@@ -178,22 +187,43 @@ class ControlLoop:
             return None
         return ticket
 
+    def _cancel(self, reason: str) -> None:
+        """Drop the plan being waited for; its command is answered as cancelled."""
+        if self._pending is not None:
+            self.plans_done.append((self._pending[0], False, f"cancelled: {reason}", 0, 0.0))
+            self._pending = None
+        self._end_segment()
+
+    def _end_segment(self) -> None:
+        """A segment ended or was cut short: the law goes back to its standing design."""
+        self.controller = self._standing
+
+    def _planner_lost(self, why: str) -> None:
+        """The planning process died: plan inline from now on (a plan then stalls the loop for
+        tens of milliseconds, which beats not being able to park), and say so."""
+        self.planner = InlinePlanner(self.rig)
+        self.planner_lost = why
+
+    def _refused(self, ticket: int, error: str) -> None:
+        self.plans_done.append((ticket, False, error, 0, 0.0))
+        if self.state is State.ENGAGING:
+            self.state = State.STANDBY
+        elif self.state is State.PARKING:
+            self.state = State.ENGAGED  # holding where it is
+        # in FAULT: the fault's fade or park cannot be planned; it holds (the daemon logs it)
+
     def _take_plan(self, result) -> None:
         """Apply a planner's answer: follow the trajectory, or stay holding if it was refused
         (an engage that cannot be planned goes back to STANDBY; nothing moved)."""
         if self._pending is None or result.ticket != self._pending[0]:
             return  # an answer to a request that a stop, a fault or a reset cancelled
-        ticket, after, internal = self._pending
+        ticket, after, internal = self._pending[:3]
         self._pending = None
         if result.error is not None:
-            self.plans_done.append((ticket, False, result.error, 0, 0.0))
-            if self.state is State.ENGAGING:
-                self.state = State.STANDBY
-            elif self.state is State.PARKING:
-                self.state = State.ENGAGED  # holding where it is
+            self._refused(ticket, result.error)
             return
         if result.design is not None:
-            self.controller = type(self.controller)(self.rig, result.design)
+            self.controller = type(self._standing)(self.rig, result.design)
         self._traj, self._k, self._after = result.traj, 0, after
         self.plans_done.append((ticket, True, "", len(result.traj), float(result.traj.t_s[-1])))
 
@@ -232,6 +262,7 @@ class ControlLoop:
     def _start_park(self) -> int | None:
         a = self._current_pose_cmd()
         self._hold_here()
+        self._up = False
         ticket = self._segment(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
                                State.STANDBY, internal=True)
         if self.state is not State.FAULT:
@@ -248,14 +279,15 @@ class ControlLoop:
         if self.state not in (State.ENGAGED, State.ENGAGING, State.PARKING):
             raise CommandRefused(self.state, "nothing is moving")
         self._traj = None
-        self._pending = None
+        self._cancel("stopped")
         self._hold_here()
         self.streaming = False
         self.state = State.ENGAGED  # holding is engaged (a stopped park no longer waits forever)
 
     def estop(self) -> None:
         self._traj = None
-        self._pending = None
+        self._cancel("emergency stop")
+        self._up = False
         self.streaming = False
         self.state = State.ESTOP
         self.dump_open = True
@@ -273,7 +305,7 @@ class ControlLoop:
         self.fault = None
         self.dump_open = False
         self._traj = None
-        self._pending = None
+        self._cancel("reset")
         self._parked_in_fault = False
         self._good = 0
         self.streaming = False
@@ -284,6 +316,7 @@ class ControlLoop:
             self.state = State.ENGAGED
         else:
             self._hold_y = None
+            self._up = False
             self.state = State.OFF  # valves null; back to STANDBY after good cycles
 
     def move(self, pose, duration_s: float) -> int | None:
@@ -309,12 +342,23 @@ class ControlLoop:
             raise CommandRefused(self.state, "setpoints need ENGAGED and no move or profile running")
         check_move(self.rig, pose)
         y = self.rig.solver.inverse(pose)
-        ref = self._hold_y if self._hold_y is not None else self.y_m
+        # measured from where the platform is commanded now (the rate-limited setpoint), not
+        # from the last target: a burst of steps cannot run ahead of the platform
+        ref = self._y_sp if self._y_sp is not None else self.y_m
         jump = float(np.abs(y - ref).max())
         if jump > self._max_setpoint_jump_m:
             raise CommandRejected(f"setpoint refused: it moves a leg {jump * 1e3:.1f} mm at once "
                                   f"(limit {self._max_setpoint_jump_m * 1e3:.1f} mm); stream "
                                   "smaller steps or use move")
+        # and the pose itself may step at most half the divergence limits (else the supervisor
+        # would see a fault in the distance between the target and the platform)
+        lim = self.supervisor.limits
+        d = np.abs(np.asarray(pose, dtype=float) - self.pose_meas)
+        if float(d[:3].max()) > 0.5 * lim.divergence_m or float(d[3:].max()) > 0.5 * lim.divergence_rad:
+            raise CommandRejected(
+                f"setpoint refused: {float(d[:3].max()) * 1e3:.1f} mm / {math.degrees(float(d[3:].max())):.2f} deg "
+                f"from the platform's pose (limit {0.5 * lim.divergence_m * 1e3:.1f} mm / "
+                f"{0.5 * math.degrees(lim.divergence_rad):.2f} deg a step); stream smaller steps or use move")
         self._y_stream[:] = y
         self._hold_y = self._y_stream
         self.pose_cmd[:] = pose
@@ -364,14 +408,14 @@ class ControlLoop:
             self.estop()
         elif fault.reaction == Reaction.STOP:
             self._traj = None
-            self._pending = None
+            self._cancel(f"fault {fault.code}")
         elif fault.code == "host_timeout":
             a = self._current_pose_cmd()
             self._hold_here()
             self._segment_safe(MoveProfile(a, self.neutral, self.transfer_time_s(a, self.neutral)), State.FAULT)
         elif fault.reaction == Reaction.PARK or fault.reaction == Reaction.HOLD:
             self._traj = None
-            self._pending = None
+            self._cancel(f"fault {fault.code}")
             self._hold_here()
             if fault.reaction == Reaction.PARK:
                 a = self._current_pose_cmd()
@@ -381,18 +425,21 @@ class ControlLoop:
     def _segment_safe(self, profile, after):
         try:
             self._segment(profile, after, internal=True)
-        except (ValueError, CommandRefused):
+        except (ValueError, CommandRefused) as err:
             self._traj = None  # cannot plan a way back: hold where we are
             self._pending = None
+            self.plans_done.append((0, False, f"the fault's move cannot be planned: {err}", 0, 0.0))
 
     def cycle(self, lateness_s: float = 0.0, missed_streak: int = 0) -> CycleOutput:
         if self._pending is not None and not self.planner.inline:
             try:
                 result = self.planner.poll()
-            except ValueError as err:  # the planning process died: hold, and say so
-                result = None
-                self.plans_done.append((self._pending[0], False, str(err), 0, 0.0))
-                self._pending = None
+            except ValueError as err:  # the planning process died: plan the request here
+                ticket, after, internal, profile, design_for = self._pending
+                self._planner_lost(str(err))
+                self.planner.submit(profile, internal, design_for)
+                r = self.planner.poll()
+                result = type(r)(ticket, r.traj, r.design, r.error)
             if result is not None:
                 self._take_plan(result)
         board = self.board
@@ -431,6 +478,9 @@ class ControlLoop:
                     self._hold_y = traj.y_d[-1].copy()
                     after = self._after
                     self._traj = None
+                    self.controller = self._standing  # a run's own design ends with the run
+                    if state is _ENGAGING and after is _ENGAGED:
+                        self._up = True
                     if state is _FAULT:
                         # a fault's park (or fade) is done: stay latched; parked means null
                         self._parked_in_fault = after is _STANDBY or self._parked_in_fault
@@ -463,7 +513,9 @@ class ControlLoop:
                                  or self.fault.reaction >= _STOP))
         if controlling and not null:
             controller = self.controller
-            if self.transfer_controller is not None and state is not _ENGAGED:
+            if self.transfer_controller is not None and (state is not _ENGAGED or not self._up):
+                # below neutral (engaging, parking, a fault's move, or held after a stop on
+                # the way) the transfer law is in charge: the configured one has no design there
                 controller = self.transfer_controller
             self._active = controller
             volts = controller.update(y, yd, self._y_sp, yd_d, ydd_d)

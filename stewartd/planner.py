@@ -172,6 +172,12 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
 
     from stewartd.config import parse_rig
 
+    import signal
+
+    # a Ctrl-C or a SIGTERM to the process group is for the daemon, which parks and then
+    # closes this process; the planner must still be there to plan that park
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         os.nice(10)  # below everything interactive; the loop is SCHED_FIFO anyway
     except OSError:
@@ -198,16 +204,24 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
                 conn.send(("summary", ticket, {"note": f"no summary: {type(err).__name__}: {err}"}))
             continue
         _, ticket, profile, internal, controller_name = request
-        traj, design, error = _plan(rig, ticket, profile, internal, controller_name)
         path = None
-        if traj is not None:
-            table = np.empty((len(traj), _WIDTH))
-            table[:, 0] = traj.t_s
-            for j, name in enumerate(_FIELDS[1:]):
-                table[:, 1 + 6 * j:7 + 6 * j] = getattr(traj, name)
-            fd, path = tempfile.mkstemp(prefix="stewartd-plan-", suffix=".npy", dir=_shm_dir())
-            with os.fdopen(fd, "wb") as fh:
-                np.save(fh, table)
+        try:
+            traj, design, error = _plan(rig, ticket, profile, internal, controller_name)
+            if traj is not None:
+                table = np.empty((len(traj), _WIDTH))
+                table[:, 0] = traj.t_s
+                for j, name in enumerate(_FIELDS[1:]):
+                    table[:, 1 + 6 * j:7 + 6 * j] = getattr(traj, name)
+                fd, path = tempfile.mkstemp(prefix="stewartd-plan-", suffix=".npy", dir=_shm_dir())
+                with os.fdopen(fd, "wb") as fh:
+                    np.save(fh, table)
+        except Exception as err:  # noqa: BLE001 (out of memory, a full /dev/shm: an answer, not a death)
+            if path is not None:
+                try:
+                    os.unlink(path)
+                except OSError:
+                    pass
+            traj, design, error, path = None, None, f"cannot plan: {type(err).__name__}: {err}", None
         conn.send(("plan", ticket, path, design, error))
 
 
@@ -303,4 +317,15 @@ class ProcessPlanner:
         self._proc.join(5)
         if self._proc.is_alive():
             self._proc.kill()
+        try:  # answers nobody took: their files go too
+            self._drain()
+        except PlanRefused:
+            pass
+        for _ticket, path, *_ in self._plans:
+            if path is not None:
+                try:
+                    os.unlink(path)
+                except OSError:
+                    pass
+        self._plans.clear()
         self._conn.close()

@@ -373,7 +373,7 @@ class Run(Command):
     the scenario's."""
 
     scenario: Annotated[str, Field(strict=True, min_length=1)]
-    duration_s: PositiveSeconds | None = None
+    duration_s: MoveSeconds | None = None
 
 
 class Faults(Command):

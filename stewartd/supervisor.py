@@ -234,8 +234,8 @@ class Supervisor:
                         unchanged[i] = 0.0
                     elif abs(yc[i] - at_change[i]) > travel:
                         unchanged[i] += dt
-                    else:
-                        unchanged[i] = 0.0
+                    # else: paused, not reset (a command oscillating about a frozen reading
+                    # still adds up; only a change of the channel starts the clock again)
                 frozen_s = lim.frozen_s
                 if max(unchanged) > frozen_s:  # no leg can be stuck before that
                     for i in range(6):

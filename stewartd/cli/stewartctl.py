@@ -189,11 +189,16 @@ def _report(args: argparse.Namespace, cmd: str, err: Exception) -> None:
     print(f"stewartctl: {text}", file=sys.stderr)
 
 
+#: commands the daemon answers when their motion is planned (up to seconds for a long profile)
+_PLANNED = {"engage", "park", "move", "run"}
+
+
 def _daemon(args: argparse.Namespace, cmd: str, cmd_args: dict | None = None):
     from stewartd.protocol import call
 
+    timeout = max(args.timeout, 60.0) if cmd in _PLANNED else args.timeout
     try:
-        return call(args.socket, cmd, cmd_args, timeout_s=args.timeout)
+        return call(args.socket, cmd, cmd_args, timeout_s=timeout)
     except OSError as err:  # every Daemon* error is an OSError or a RuntimeError
         _report(args, cmd, err)
     except RuntimeError as err:
@@ -255,7 +260,11 @@ def _move(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    text = Path(args.profile).read_text(encoding="utf-8") if Path(args.profile).is_file() else args.profile
+    try:
+        text = Path(args.profile).read_text(encoding="utf-8") if Path(args.profile).is_file() else args.profile
+    except (OSError, UnicodeDecodeError) as err:
+        print(f"stewartctl: run: cannot read {args.profile}: {err}", file=sys.stderr)
+        return 1
     r = _daemon(args, "run", {"scenario": text, "duration_s": args.duration})
     if r is None:
         return 1
@@ -285,6 +294,9 @@ def _run(args: argparse.Namespace) -> int:
         print(axis_line(axis, m))
     if last.get("note"):
         print(f"  {last['note']}")
+    if not last.get("completed", False):
+        print("stewartctl: run: the profile did not run to its end (stopped?)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -375,9 +387,32 @@ def _push_timeout(header: dict) -> float:
     return max(5.0, 4.0 * header["frame_cycles"] * meta["decimation"] / meta["rate_hz"])
 
 
+def _record_stream(conn, writer, header: dict, args: argparse.Namespace, rate: float) -> bool:
+    """Write pushed frames until the subscription ends; False when the stream stopped early."""
+    from stewartd.protocol import DaemonDisconnected, DaemonTimeout
+    from stewartd.telemetry import TelemetryError
+
+    while True:
+        try:
+            msg = conn.next_push(_push_timeout(header))
+        except (DaemonDisconnected, DaemonTimeout) as err:
+            print(f"\nstewartctl: record: the stream stopped early ({err}); {args.file} keeps "
+                  f"the {writer.cycles} samples that arrived", file=sys.stderr)
+            return False
+        if "telemetry_end" in msg:
+            return True
+        if "telemetry" in msg:
+            try:
+                writer.write(msg["telemetry"])
+            except TelemetryError as err:
+                print(f"\nstewartctl: record: bad telemetry from the daemon: {err}", file=sys.stderr)
+                return False
+            if sys.stderr.isatty():
+                sys.stderr.write(f"\rrecording {writer.cycles / rate:6.1f}/{args.duration:g} s")
+
+
 def _record(args: argparse.Namespace) -> int:
     """Record every cycle (or every --decimation-th) for --duration seconds to FILE."""
-    from stewartd.protocol import DaemonDisconnected, DaemonTimeout
     from stewartd.telemetry import StreamWriter, TelemetryError
 
     got = _subscribe(args, args.decimation, args.duration)
@@ -391,27 +426,12 @@ def _record(args: argparse.Namespace) -> int:
         conn.close()
         print(f"stewartctl: record: cannot write {args.file}: {err}", file=sys.stderr)
         return 1
-    ok = True
     with conn, writer:
-        while True:
-            try:
-                msg = conn.next_push(_push_timeout(header))
-            except (DaemonDisconnected, DaemonTimeout) as err:
-                print(f"\nstewartctl: record: the stream stopped early ({err}); {args.file} keeps "
-                      f"the {writer.cycles} samples that arrived", file=sys.stderr)
-                ok = False
-                break
-            if "telemetry_end" in msg:
-                break
-            if "telemetry" in msg:
-                try:
-                    writer.write(msg["telemetry"])
-                except TelemetryError as err:
-                    print(f"\nstewartctl: record: bad telemetry from the daemon: {err}", file=sys.stderr)
-                    ok = False
-                    break
-                if sys.stderr.isatty():
-                    sys.stderr.write(f"\rrecording {writer.cycles / rate:6.1f}/{args.duration:g} s")
+        try:
+            ok = _record_stream(conn, writer, header, args, rate)
+        except KeyboardInterrupt:  # the frames that arrived are in the file
+            print(f"\nstewartctl: record: interrupted; {args.file} keeps what arrived", file=sys.stderr)
+            ok = False
     if sys.stderr.isatty():
         sys.stderr.write("\n")
     print(f"record: {writer.cycles} samples ({writer.cycles / rate:.2f} s at {rate:g} Hz) in {args.file}")

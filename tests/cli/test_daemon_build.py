@@ -45,3 +45,31 @@ def test_every_law_engages_from_the_settled_pose(motion_bed, law, transfer):
         board.advance(loop.dt_s)
     assert loop.state is State.ENGAGED and loop._active is loop.controller
     board.close()
+
+
+def test_a_stop_on_the_way_up_stays_with_the_transfer_law(motion_bed):
+    """Review finding: stopped at 60 % of the rise, robust-lyapunov took over below neutral,
+    where it has no design, and ran into a chamber-pressure fault. The transfer law stays in
+    charge until an engage has reached neutral."""
+    loop = build(_rig(motion_bed, "robust-lyapunov"), "sil")
+    board = loop.board
+    for _ in range(50):
+        loop.cycle()
+        board.advance(loop.dt_s)
+    loop.engage()
+    n = int(0.6 * len(loop.trajectory))
+    for _ in range(n):
+        loop.cycle()
+        board.advance(loop.dt_s)
+    loop.stop()
+    for _ in range(3000):
+        loop.cycle()
+        board.advance(loop.dt_s)
+    assert loop.state is State.ENGAGED and loop.fault is None, loop.fault
+    assert loop._active is loop.transfer_controller
+    loop.park()  # and it can still go down
+    while loop.state is State.PARKING:
+        loop.cycle()
+        board.advance(loop.dt_s)
+    assert loop.state is State.STANDBY, loop.fault
+    board.close()

@@ -227,6 +227,9 @@ def test_a_silent_streaming_host_fades_to_neutral(daemon):
                 assert conn.request("setpoint", {"pose": [0, 0, 0.0005 * k, 0, 0, 0]})["state"] == "ENGAGED"
             except Exception:
                 raise AssertionError(f"setpoint {k}: {conn.request('faults')}") from None
+            # a host streams at the platform's pace (lockstep runs faster than this loop)
+            while abs(conn.request("status")["pose"][2] - 0.0005 * k) > 0.005:
+                pass
         st = conn.request("status")
         assert st["streaming"] and st["state"] == "ENGAGED"
         # a setpoint that jumps is refused and changes nothing

@@ -105,3 +105,49 @@ def test_run_summaries_are_made_by_the_process(process_planner):
     roll = got[1]["axes"]["roll"]
     assert abs(roll["amplitude_error"][0] - 0.1) < 1e-6 and abs(roll["phase_lag_deg"][0] - 10) < 1e-6
     assert not os.path.exists(path)  # the record is removed once summarised
+
+
+class _NextPollPlanner(InlinePlanner):
+    """Answers on the next poll, like the planning process (a stand-in: deterministic)."""
+
+    inline = False
+
+
+def test_a_cancelled_plan_is_answered_and_a_late_answer_ignored(motion_bed):
+    loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
+    run(loop, board, 0.05)
+    loop.planner = _NextPollPlanner(motion_bed)
+    ticket = loop.engage()
+    run(loop, board, 0.002)
+    while loop.busy:
+        run(loop, board, 0.001)
+    assert loop.state is State.ENGAGED
+    loop.plans_done.clear()
+    ticket = loop.move(np.array([0, 0, 0.02, 0, 0, 0]), 1.0)
+    loop.stop()  # before its plan came back
+    assert loop.plans_done == [(ticket, False, "cancelled: stopped", 0, 0.0)]
+    run(loop, board, 0.01)  # the late answer: ignored, nothing moves
+    assert not loop.busy and loop.trajectory is None and loop.state is State.ENGAGED
+
+
+def test_a_dead_planning_process_is_replaced_by_inline_planning(motion_bed):
+    """A planner that died (killed, out of memory) must not leave the platform unable to
+    park: the loop plans inline from then on and says so."""
+    planner = ProcessPlanner(CONFIG.read_text(), str(CONFIG))
+    try:
+        loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
+        run(loop, board, 0.05)
+        loop.planner = planner
+        loop.engage()
+        while loop.trajectory is None:
+            loop._take_plan(planner.wait(60))
+        while loop.state is State.ENGAGING:
+            run(loop, board, 0.001)
+        planner._proc.kill()
+        planner._proc.join(10)
+        loop.park()
+        run(loop, board, 0.01)
+        assert loop.state is State.PARKING and loop.trajectory is not None
+        assert loop.planner_lost and isinstance(loop.planner, InlinePlanner)
+    finally:
+        planner.close()

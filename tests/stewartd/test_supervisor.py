@@ -210,3 +210,25 @@ def test_a_long_hold_then_a_small_step_is_not_a_frozen_sensor(motion_bed):
     fired = [f for f in faults if f is not None]
     assert fired and fired[0].code == "sensor_frozen"
     assert fired[0].values["seconds"] == pytest.approx(motion_bed.supervisor.frozen_s, abs=2 * dt)
+
+
+@pytest.mark.parametrize("amplitude_m, freq_hz", [(0.005, 1.0), (0.002, 5.0), (0.02, 0.2)])
+def test_a_frozen_lvdt_under_an_oscillating_command_is_caught(motion_bed, amplitude_m, freq_hz):
+    """The frozen clock pauses while the command is back near the frozen reading; it does not
+    start again, so vibration about a dead channel adds up to frozen_s (review finding: with a
+    reset instead of a pause, 5 mm at 1 Hz was never caught)."""
+    sup = Supervisor(motion_bed)
+    dt = 1.0 / motion_bed.loop.rate_hz
+    base = healthy(motion_bed)["y_m"]
+    fired = None
+    for k in range(int(10.0 / dt)):
+        cmd = base.copy()
+        cmd[0] += amplitude_m * math.sin(2 * math.pi * freq_hz * k * dt)
+        y = cmd.copy()
+        y[0] = base[0]  # leg 1's channel is dead
+        f = check(sup, y_m=y, y_cmd=cmd, t_s=k * dt)
+        if f is not None:
+            fired = (f, k * dt)
+            break
+    assert fired is not None and fired[0].code == "sensor_frozen" and fired[0].values["leg"] == 1
+    assert fired[1] < 3.0  # frozen_s of asked-for travel accumulates within a few periods
