@@ -531,6 +531,11 @@ class Daemon:
         finally:
             gc.enable()
             self.loop.planner.close()
+            if self._run is not None:  # a run cut short by the exit: its record goes too
+                try:
+                    os.unlink(self._run["path"])
+                except (OSError, KeyError):
+                    pass
             self.server.close()
             board.close()
             log.info("loop_stopped", state=self.loop.state.value, **self.stats.as_dict())
