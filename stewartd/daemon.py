@@ -485,12 +485,15 @@ class Daemon:
                     parking = True
                     sd_notify("STOPPING=1")
                     log.info("stopping", state=self.loop.state.value)
-                    if self.loop.state in (State.ENGAGED, State.ENGAGING):
-                        try:
+                    try:
+                        if self.loop.state in (State.ENGAGED, State.ENGAGING):
                             self.loop.park()
-                        except (LoopRefused, ValueError) as err:  # cannot plan the park: hold
-                            log.error("park_on_stop_refused", reason=str(err))
-                if parking and self.loop.state not in (State.PARKING, State.ENGAGING, State.ENGAGED):
+                        elif self.loop.regulating_fault:  # a hold or a fade: park it too
+                            self.loop.park_from_fault()
+                    except (LoopRefused, ValueError) as err:  # cannot plan the park: hold
+                        log.error("park_on_stop_refused", reason=str(err))
+                if parking and self.loop.state not in (State.PARKING, State.ENGAGING, State.ENGAGED) \
+                        and not (self.loop.regulating_fault and self.loop.busy):
                     break
                 if max_cycles is not None and st.cycles >= max_cycles:
                     break

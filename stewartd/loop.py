@@ -52,6 +52,9 @@ class State(str, Enum):
 
 
 STATE_CODES = {s: i for i, s in enumerate(State)}
+#: a plan not back after this long is given up (a hung or starved planning process): the
+#: command is refused and the platform holds
+PLAN_TIMEOUT_S = 30.0
 # the cycle's state tests: identity against module constants (an Enum attribute lookup costs
 # about 0.1 us, a membership test in a tuple of str-Enum members 0.3 us)
 _OFF, _STANDBY, _ENGAGING, _ENGAGED = State.OFF, State.STANDBY, State.ENGAGING, State.ENGAGED
@@ -123,6 +126,8 @@ class ControlLoop:
         self.planner = planner or InlinePlanner(rig)
         #: the plan being waited for: (ticket, after, internal, profile, design_for)
         self._pending: tuple | None = None
+        self._pending_cycles = 0
+        self._plan_timeout_cycles = int(PLAN_TIMEOUT_S * rig.loop.rate_hz)
         #: answers to plans (ticket, ok, message, samples, duration_s), for the daemon's replies
         self.plans_done: list[tuple[int, bool, str, int, float]] = []
         self.dt_s = 1.0 / rig.loop.rate_hz
@@ -174,6 +179,7 @@ class ControlLoop:
             ticket = self.planner.submit(profile, internal, design_for)
         self._cancel("replaced by a new motion")
         self._pending = (ticket, after, internal, profile, design_for)
+        self._pending_cycles = 0
         self._traj = None
         if self.planner.inline:
             result = self.planner.poll()
@@ -269,6 +275,23 @@ class ControlLoop:
             self.state = State.PARKING
         self.streaming = False
         return ticket
+
+    @property
+    def regulating_fault(self) -> bool:
+        """Latched in a fault whose reaction keeps the platform under control (hold, park, a
+        fade), and not yet parked."""
+        return (self.state is State.FAULT and self.fault is not None
+                and self.fault.reaction < Reaction.STOP and not self._parked_in_fault)
+
+    def park_from_fault(self) -> int | None:
+        """Shutting down in a regulating fault: park (a fault's park already under way goes
+        on). The fault stays latched; parked, the valves go to null."""
+        if not self.regulating_fault:
+            raise CommandRefused(self.state, "nothing under control to park")
+        if self.busy and self._after is State.STANDBY:
+            return None
+        self._cancel("the daemon stops: parking")
+        return self._start_park()
 
     def _hold_here(self) -> None:
         """Hold the present setpoint (a motion cut short stays where it had got to)."""
@@ -432,8 +455,14 @@ class ControlLoop:
 
     def cycle(self, lateness_s: float = 0.0, missed_streak: int = 0) -> CycleOutput:
         if self._pending is not None and not self.planner.inline:
+            self._pending_cycles += 1
             try:
                 result = self.planner.poll()
+                if result is None and self._pending_cycles > self._plan_timeout_cycles:
+                    ticket = self._pending[0]
+                    self._pending = None
+                    self._refused(ticket, f"planning took longer than {PLAN_TIMEOUT_S:g} s")
+                    self._end_segment()
             except ValueError as err:  # the planning process died: plan the request here
                 ticket, after, internal, profile, design_for = self._pending
                 self._planner_lost(str(err))

@@ -169,3 +169,23 @@ def test_setpoint_refusals_change_nothing(motion_bed):
     # without a streaming host, silence is no fault: the loop holds a move's end for ever
     run(loop, board, 2.0 + motion_bed.supervisor.host_timeout_s + 0.5)
     assert loop.state is State.ENGAGED and abs(loop.pose_meas[2] - 0.03) < 0.002
+
+
+def test_shutting_down_in_a_hold_fault_parks(motion_bed):
+    """SIGTERM in a regulating fault (here the host-timeout fade, done, holding neutral): the
+    daemon parks rather than dropping the valves where the platform stands."""
+    loop, board = engaged(motion_bed)
+    loop.setpoint(np.array([0, 0, 0.005, 0, 0, 0]))
+    run(loop, board, motion_bed.supervisor.host_timeout_s + 0.2)
+    assert loop.state is State.FAULT and loop.regulating_fault
+    run(loop, board, loop._traj.t_s[-1] + 0.2 if loop._traj is not None else 0.2)
+    loop.park_from_fault()
+    assert loop.busy
+    while loop.busy:
+        run(loop, board, 0.01)
+    assert loop.state is State.FAULT and not loop.regulating_fault  # parked: the valves at null
+    run(loop, board, 0.05)
+    assert np.all(loop.volts == 0)
+    np.testing.assert_allclose(loop.y_m, motion_bed.solver.inverse(loop.settled), atol=0.003)
+    with pytest.raises(CommandRefused):
+        loop.park_from_fault()
