@@ -375,7 +375,11 @@ class Daemon:
         check_rig(sc, self.rig)
         duration = args.duration_s if args.duration_s is not None else sc.duration_s
         # a robust law gets the bounds of this profile, as `stewartctl sim` gives it
-        ticket = self.loop.run(sc.build_profile(self.rig.trajectory.ramp_s, duration), redesign=True)
+        from stewartd.planner import ProfileRecipe
+
+        # built where it is planned (a CSV of minutes takes ~0.2 s to read: not in the loop)
+        recipe = ProfileRecipe(sc, self.rig.trajectory.ramp_s, duration, tuple(self.loop.pose_cmd.tolist()))
+        ticket = self.loop.run(recipe, redesign=True)
         log.info("command_accepted", cmd="run", uid=peer.uid, scenario=sc.name, duration_s=duration)
         run = {"scenario": sc, "duration_s": duration}
         if ticket is not None:

@@ -395,9 +395,10 @@ class ControlLoop:
         ``stewartctl sim`` does), else it keeps its design."""
         if self.state is not State.ENGAGED or self.busy:
             raise CommandRefused(self.state, "run needs ENGAGED and at rest")
-        start = profile.evaluate(np.array([0.0]))[0][0]
-        if np.abs(start - self._current_pose_cmd()).max() > 1e-6:
-            raise CommandRefused(self.state, "the profile must start at the commanded pose (neutral)")
+        if isinstance(profile, Profile):  # (a ProfileRecipe is built and checked by the planner)
+            start = profile.evaluate(np.array([0.0]))[0][0]
+            if np.abs(start - self._current_pose_cmd()).max() > 1e-6:
+                raise CommandRefused(self.state, "the profile must start at the commanded pose (neutral)")
         self._hold_here()
         ticket = self._segment(profile, State.ENGAGED, redesign=redesign)
         self.streaming = False

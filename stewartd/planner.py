@@ -72,6 +72,21 @@ def summarise_record(path: str, k: int, name: str, excited_axes: dict, end_s: fl
 
 
 @dataclass(frozen=True)
+class ProfileRecipe:
+    """A scenario's profile, to be built where it is planned: reading a CSV of minutes of
+    motion takes hundreds of milliseconds, which must not happen in the loop's thread. It must
+    start at ``start_pose`` (the commanded pose when the run was asked for)."""
+
+    scenario: object
+    ramp_s: float
+    duration_s: float
+    start_pose: tuple
+
+    def build(self) -> Profile:
+        return self.scenario.build_profile(self.ramp_s, self.duration_s)
+
+
+@dataclass(frozen=True)
 class PlanResult:
     ticket: int
     traj: LegTrajectory | None
@@ -85,6 +100,15 @@ def plan_segment(rig: "RigConfig", profile: Profile, internal: bool) -> LegTraje
     speed and acceleration); the loop's own engage, park and fade segments leave the pose-limit
     box by design (the settled pose sits low), so they are checked in leg space only, against
     the cushion margin and the leg speed limit. Raises :class:`PlanRefused`."""
+    if isinstance(profile, ProfileRecipe):
+        recipe = profile
+        try:
+            profile = recipe.build()
+        except OSError as err:
+            raise PlanRefused(f"cannot read the profile: {err}") from None
+        start = profile.evaluate(np.array([0.0]))[0][0]
+        if np.abs(start - np.asarray(recipe.start_pose)).max() > 1e-6:
+            raise PlanRefused("the profile must start at the commanded pose (neutral)")
     traj = sample(rig, profile, rig.loop.rate_hz)
     if internal:
         m = rig.supervisor.cushion_margin_m

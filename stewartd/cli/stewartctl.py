@@ -317,7 +317,14 @@ def _wait(args: argparse.Namespace) -> int:
 
     from stewartd.protocol import DaemonNotRunning, call
 
+    from stewartd.loop import State
+
     wanted = {w.strip().upper() for w in args.states.split(",")}
+    unknown = wanted - {s.value for s in State}
+    if unknown:
+        print(f"stewartctl: wait: unknown state {', '.join(sorted(unknown))} (states: "
+              f"{', '.join(s.value for s in State)})", file=sys.stderr)
+        return 2
     t_end = time.monotonic() + args.timeout_s
     st = None
     while True:
@@ -502,7 +509,7 @@ def _watch(args: argparse.Namespace) -> int:
                 shown += 1
     except KeyboardInterrupt:
         return 0
-    except (DaemonDisconnected, DaemonTimeout) as err:
+    except (DaemonDisconnected, DaemonTimeout, OSError, RuntimeError) as err:
         _report(args, "watch", err)
         return 1
     return 0

@@ -151,3 +151,29 @@ def test_a_dead_planning_process_is_replaced_by_inline_planning(motion_bed):
         assert loop.planner_lost and isinstance(loop.planner, InlinePlanner)
     finally:
         planner.close()
+
+
+def test_a_csv_run_is_read_and_planned_in_the_process(motion_bed, process_planner, tmp_path):
+    """Review finding: the CSV of a run was read in the daemon's handler (0.2 s for 10 min of
+    rows, in the loop's thread). A ProfileRecipe is built where it is planned; a bad file comes
+    back as the plan's refusal, naming the line."""
+    import tomllib
+
+    from stewartd.planner import ProfileRecipe
+    from stewartd.scenario import parse_scenario
+
+    t = np.arange(0, 12.001, 0.01)
+    rows = [f"{x:.3f},{0.02 * np.sin(2 * np.pi * 0.5 * x) * min(1, x / 2, (12 - x) / 2):.6f}" for x in t]
+    good = tmp_path / "heave.csv"
+    good.write_text("time_s,heave_m\n" + "\n".join(rows) + "\n")
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,heave_m\n0,0\n0.1,abc\n")
+    for path, expect in ((good, None), (bad, "bad.csv:3: heave_m"), (tmp_path / "missing.csv", "cannot read")):
+        sc = parse_scenario(tomllib.loads(f'duration_s = 12.0\n[profile]\ncsv = "{path}"\n'),
+                            "<test>", "test")
+        process_planner.submit(ProfileRecipe(sc, 2.0, 12.0, (0.0,) * 6), False)
+        r = process_planner.wait(60)
+        if expect is None:
+            assert r.error is None and abs(r.traj.pose[:, 2]).max() > 0.015
+        else:
+            assert r.traj is None and expect in r.error, r.error
