@@ -307,6 +307,12 @@ class Daemon:
             d, cmd, run = entry
             if ok and loop.trajectory is None:  # accepted, then cut short in the same cycle
                 ok, message = False, "cancelled before it started (stop, fault or reset)"
+            if ok and cmd in ("move", "run") and not self.server.is_connected(d.client_id):
+                # whoever asked left before the answer (Ctrl-C, a timeout): do not start
+                # moving for nobody; engage and park go on, they only bring it to rest
+                loop.stop()  # (nothing pending now: it adds no answer of its own)
+                log.info("command_abandoned", cmd=cmd, reason="the client left before the plan came back")
+                continue
             if not ok:
                 log.info("command_refused", cmd=cmd, reason=message)
                 self.server.fail(d, "cancelled" if message.startswith("cancelled") else "rejected", message)

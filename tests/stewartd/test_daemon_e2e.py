@@ -331,3 +331,30 @@ def test_realtime_moves_are_planned_off_the_loop_and_answered_with_the_plan(tmp_
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
+
+
+def test_a_move_whose_client_left_before_the_answer_does_not_start(tmp_path):
+    """On the realtime clock a move is answered when its plan is back; a client that has gone
+    by then (Ctrl-C, its own timeout) does not get a motion started for nobody."""
+    from stewartd.protocol import encode_frame
+
+    sock = tmp_path / "gone.sock"
+    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/prototype.toml",
+                             "--socket", str(sock), "--clock", "realtime"], cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        assert ctl(sock, "engage").returncode == 0
+        wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 60)
+        with socket.socket(socket.AF_UNIX) as s:  # ask for a 30 mm heave and leave at once
+            s.connect(str(sock))
+            s.sendall(encode_frame({"id": 1, "cmd": "move",
+                                    "args": {"pose": [0, 0, 0.03, 0, 0, 0], "duration_s": 1.0}}))
+        time.sleep(2.0)
+        st = status(sock)
+        assert st["state"] == "ENGAGED" and not st["busy"] and abs(st["pose"][2]) < 0.003
+        assert ctl(sock, "estop").returncode == 0
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    assert '"command_abandoned"' in err
