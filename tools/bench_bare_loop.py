@@ -29,7 +29,7 @@ from bench_realtime import parse_cyclictest_histogram  # noqa: E402
 from stewartd.daemon import Histogram, sleep_until_ns, try_realtime  # noqa: E402
 
 
-def bare_loop(duration_s: float, period_ns: int = 1_000_000) -> dict:
+def bare_loop(duration_s: float, period_ns: int = 1_000_000, busy_ns: int = 0) -> dict:
     lateness = Histogram()
     missed = cycles = 0
     gc.collect()
@@ -42,6 +42,8 @@ def bare_loop(duration_s: float, period_ns: int = 1_000_000) -> dict:
         wake = time.monotonic_ns()
         lateness.add(max(wake - next_ns, 0) / 1e9)
         cycles += 1
+        while busy_ns and time.monotonic_ns() - wake < busy_ns:
+            pass  # a cycle's worth of work (--busy-us), without touching memory
         next_ns += period_ns
         now = time.monotonic_ns()
         if now > next_ns:
@@ -57,6 +59,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=int, default=60)
     ap.add_argument("--priority", type=int, default=80)
+    ap.add_argument("--busy-us", type=int, default=0,
+                    help="spin this long in each cycle (the daemon's cycle and slack work: ~150)")
     args = ap.parse_args(argv)
     ct = shutil.which("cyclictest")
     if ct is None:
@@ -65,11 +69,11 @@ def main(argv=None) -> int:
     proc = subprocess.Popen([ct, "-m", "-p", str(args.priority), "-i", "1000", "-t", "1", "-D",
                              str(args.duration), "-q", "-h", "10000"], stdout=subprocess.PIPE, text=True)
     got = try_realtime(args.priority, None)
-    bare = bare_loop(args.duration)
+    bare = bare_loop(args.duration, busy_ns=args.busy_us * 1000)
     out, _ = proc.communicate(timeout=args.duration + 30)
     hist = parse_cyclictest_histogram(out)
     ct_p99 = hist.percentile(99)
-    print(f"bare Python loop, {args.duration} s at 1 kHz, {got}")
+    print(f"bare Python loop, {args.duration} s at 1 kHz, {args.busy_us} us busy a cycle, {got}")
     print(f"  bare loop:  {bare['cycles']} cycles, missed {bare['missed']} "
           f"({100 * bare['missed'] / max(bare['cycles'] + bare['missed'], 1):.3f} %), lateness p50/p99/max "
           f"{bare['lateness_p50_us']:.0f} / {bare['lateness_p99_us']:.0f} / {bare['lateness_max_us']:.0f} us")
