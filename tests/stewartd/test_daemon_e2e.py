@@ -43,10 +43,19 @@ def wait_for(sock, pred, timeout_s=60.0):
     raise AssertionError(f"condition not reached within {timeout_s} s")
 
 
-def start(sock, *extra):
-    return subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/motion-bed.toml",
+def start(sock, *extra, config="config/motion-bed.toml"):
+    return subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(config),
                              "--socket", str(sock), *extra], cwd=REPO_ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def engaged_realtime_prototype(sock):
+    """The prototype rig (a 10 s engage) on the realtime clock, engaged and at rest."""
+    proc = start(sock, "--clock", "realtime", config="config/prototype.toml")
+    wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+    assert ctl(sock, "engage").returncode == 0
+    wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 60)
+    return proc
 
 
 @pytest.fixture()
@@ -116,9 +125,7 @@ def test_engage_move_refusal_garbage_and_sigterm_park(daemon):
 
 def test_realtime_clock_keeps_its_rate(tmp_path):
     sock = tmp_path / "rt.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/motion-bed.toml",
-                             "--socket", str(sock), "--clock", "realtime"], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start(sock, "--clock", "realtime")
     try:
         st0 = wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
         t0 = time.monotonic()
@@ -292,9 +299,7 @@ def test_socket_mode_from_config_and_unknown_permitted_group_refused(tmp_path):
     tight = tmp_path / "tight.toml"
     tight.write_text(text.replace('socket_mode = "0660"', 'socket_mode = "0600"'))
     sock = tmp_path / "t.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(tight), "--socket",
-                             str(sock), "--clock", "lockstep"], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start(sock, "--clock", "lockstep", config=tight)
     try:
         wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
         assert stat.S_IMODE(os.stat(sock).st_mode) == 0o600
@@ -308,13 +313,8 @@ def test_realtime_moves_are_planned_off_the_loop_and_answered_with_the_plan(tmp_
     plan is accepted or refused, so an unreachable pose still fails with its reason and
     nothing moves (the prototype rig: a 10 s engage)."""
     sock = tmp_path / "rtp.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/prototype.toml",
-                             "--socket", str(sock), "--clock", "realtime"], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = engaged_realtime_prototype(sock)
     try:
-        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
-        assert ctl(sock, "engage").returncode == 0
-        wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 60)
         # the pose is inside the axis limits but the move is too quick for the legs (0.15 m in
         # 0.3 s): refused by the trajectory check in the planning process, answered as a refusal
         p = ctl(sock, "move", "0", "0", "0.15", "0", "0", "0", "--duration", "0.3")
@@ -339,13 +339,8 @@ def test_a_move_whose_client_left_before_the_answer_does_not_start(tmp_path):
     from stewartd.protocol import encode_frame
 
     sock = tmp_path / "gone.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", "config/prototype.toml",
-                             "--socket", str(sock), "--clock", "realtime"], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = engaged_realtime_prototype(sock)
     try:
-        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
-        assert ctl(sock, "engage").returncode == 0
-        wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 60)
         with socket.socket(socket.AF_UNIX) as s:  # ask for a 30 mm heave and leave at once
             s.connect(str(sock))
             s.sendall(encode_frame({"id": 1, "cmd": "move",
