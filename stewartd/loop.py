@@ -508,7 +508,7 @@ class ControlLoop:
                     self._hold_y = traj.y_d[-1].copy()
                     after = self._after
                     self._traj = None
-                    self.controller = self._standing  # a run's own design ends with the run
+                    self._end_segment()  # a run's own design ends with the run
                     if state is _ENGAGING and after is _ENGAGED:
                         self._up = True
                     if state is _FAULT:
