@@ -169,6 +169,11 @@ def try_realtime(priority: int, cpu: int | None) -> dict:
     return got
 
 
+def _pose_si(pose) -> np.ndarray:
+    """A pose at the edge (m, m, m, deg, deg, deg) in SI (m and rad)."""
+    return np.array([*pose[:3], *(math.radians(a) for a in pose[3:])])
+
+
 def _ids(names, lookup, kind: str) -> set[int]:
     """Numeric ids of configured user or group names (a number is taken as an id)."""
     out = set()
@@ -210,7 +215,7 @@ class Daemon:
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
         self._stop = False
         self._ready_sent = False
-        self._run = None  # (scenario, t0 index, arrays) of a profile being run
+        self._run = None  # the profile being run: scenario, progress, its record in /dev/shm
         self.last_run: dict | None = None
         wd = os.environ.get("WATCHDOG_USEC")
         self._watchdog_every = max(1, int(int(wd) / 2e6 / self.period_s)) if wd else 0
@@ -254,8 +259,7 @@ class Daemon:
             if cmd == "subscribe":
                 return self._subscribe(args, peer)
             if cmd == "setpoint":
-                pose = list(args.pose[:3]) + [math.radians(a) for a in args.pose[3:]]
-                loop.setpoint(np.array(pose))
+                loop.setpoint(_pose_si(args.pose))
                 return {"state": loop.state.value}  # streamed: no log event per setpoint
             ticket = None
             if cmd == "engage":
@@ -269,8 +273,7 @@ class Daemon:
             elif cmd == "reset":
                 loop.reset()
             elif cmd == "move":
-                pose = list(args.pose[:3]) + [math.radians(a) for a in args.pose[3:]]
-                ticket = loop.move(np.array(pose), args.duration_s)
+                ticket = loop.move(_pose_si(args.pose), args.duration_s)
             elif cmd == "run":
                 return self._start_run(args, peer)
             else:
@@ -363,8 +366,9 @@ class Daemon:
 
     def _start_run(self, args, peer) -> dict | Deferred:
         """Run a scenario's profile (its plant overrides and faults are for SIL runs of
-        ``stewartctl sim`` and are ignored here). Arrays for the tracking summary are allocated
-        now, not in the cycle."""
+        ``stewartctl sim`` and are ignored here). The profile is built and planned, and a
+        robust law designed for it, where plans are made (``ProfileRecipe``); the reply comes
+        with the plan."""
         import tomllib
 
         from stewartd.scenario import BUILT_IN, check_rig, load_scenario, parse_scenario
@@ -380,10 +384,10 @@ class Daemon:
                                      "args.scenario") from None
         check_rig(sc, self.rig)
         duration = args.duration_s if args.duration_s is not None else sc.duration_s
-        # a robust law gets the bounds of this profile, as `stewartctl sim` gives it
         from stewartd.planner import ProfileRecipe
 
-        # built where it is planned (a CSV of minutes takes ~0.2 s to read: not in the loop)
+        # built where it is planned (a CSV of minutes takes ~0.2 s to read: not in the loop);
+        # redesign: a robust law gets the bounds of this profile, as `stewartctl sim` gives it
         recipe = ProfileRecipe(sc, self.rig.trajectory.ramp_s, duration, tuple(self.loop.pose_cmd.tolist()))
         ticket = self.loop.run(recipe, redesign=True)
         log.info("command_accepted", cmd="run", uid=peer.uid, scenario=sc.name, duration_s=duration)

@@ -320,8 +320,7 @@ class ControlLoop:
             raise CommandRefused(self.state, "reset clears FAULT or ESTOP")
         if self.fault is not None and self.fault.reaction >= Reaction.STOP and self._cause_present():
             raise CommandRefused(self.state, f"the cause is still there: {self.fault.message}")
-        regulating = (self.state is State.FAULT and self.fault is not None
-                      and self.fault.reaction < Reaction.STOP and not self._parked_in_fault)
+        regulating = self.regulating_fault
         if regulating and self.busy:
             raise CommandRefused(self.state, "the platform is still on its way after the fault "
                                  "(fading or parking); reset when it has arrived")
@@ -335,7 +334,7 @@ class ControlLoop:
         self.supervisor.reset_timers()
         if regulating:
             # held (or faded to neutral) under control all along: keep holding, engaged
-            self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
+            self._hold_here()
             self.state = State.ENGAGED
         else:
             self._hold_y = None
@@ -359,8 +358,9 @@ class ControlLoop:
         rate limited in leg space by the supervisor. From the first one the host is watched: if
         it falls silent for ``supervisor.host_timeout_s`` the platform fades to neutral (fault
         ``host_timeout``), it never holds the last command. A setpoint that leaves the
-        workspace, or moves a leg more than ``supervisor.max_setpoint_jump_m`` from the last
-        one, is refused and changes nothing."""
+        workspace, moves a leg more than ``supervisor.max_setpoint_jump_m`` from the present
+        (rate-limited) command, or steps the pose more than half the divergence limits from
+        the measured pose, is refused and changes nothing."""
         if self.state is not State.ENGAGED or self.busy:
             raise CommandRefused(self.state, "setpoints need ENGAGED and no move or profile running")
         check_move(self.rig, pose)
@@ -385,8 +385,7 @@ class ControlLoop:
         self._y_stream[:] = y
         self._hold_y = self._y_stream
         self.pose_cmd[:] = pose
-        if not self.streaming:
-            self.streaming = True
+        self.streaming = True
         self.supervisor.host_seen()
 
     def run(self, profile: Profile, redesign: bool = False) -> int | None:
@@ -454,24 +453,29 @@ class ControlLoop:
             self._pending = None
             self.plans_done.append((0, False, f"the fault's move cannot be planned: {err}", 0, 0.0))
 
+    def _poll_plan(self) -> None:
+        """A plan is pending with the planning process: take its answer if it has come, give
+        it up after PLAN_TIMEOUT_S, plan it here if the process has died."""
+        self._pending_cycles += 1
+        try:
+            result = self.planner.poll()
+        except ValueError as err:  # the planning process died: plan the request here
+            ticket, after, internal, profile, design_for = self._pending
+            self._planner_lost(str(err))
+            self.planner.submit(profile, internal, design_for)
+            r = self.planner.poll()
+            result = type(r)(ticket, r.traj, r.design, r.error)
+        if result is not None:
+            self._take_plan(result)
+        elif self._pending_cycles > self._plan_timeout_cycles:
+            ticket = self._pending[0]
+            self._pending = None
+            self._refused(ticket, f"planning took longer than {PLAN_TIMEOUT_S:g} s")
+            self._end_segment()
+
     def cycle(self, lateness_s: float = 0.0, missed_streak: int = 0) -> CycleOutput:
         if self._pending is not None and not self.planner.inline:
-            self._pending_cycles += 1
-            try:
-                result = self.planner.poll()
-                if result is None and self._pending_cycles > self._plan_timeout_cycles:
-                    ticket = self._pending[0]
-                    self._pending = None
-                    self._refused(ticket, f"planning took longer than {PLAN_TIMEOUT_S:g} s")
-                    self._end_segment()
-            except ValueError as err:  # the planning process died: plan the request here
-                ticket, after, internal, profile, design_for = self._pending
-                self._planner_lost(str(err))
-                self.planner.submit(profile, internal, design_for)
-                r = self.planner.poll()
-                result = type(r)(ticket, r.traj, r.design, r.error)
-            if result is not None:
-                self._take_plan(result)
+            self._poll_plan()
         board = self.board
         sample_ad = board.read()
         self.t_s = t_s = sample_ad.time_s

@@ -139,7 +139,7 @@ def design_segment(rig: "RigConfig", traj: LegTrajectory, controller_name: str) 
     return design
 
 
-def _plan(rig, ticket, profile, internal, controller_name) -> tuple[LegTrajectory | None, object, str | None]:
+def _plan(rig, profile, internal, controller_name) -> tuple[LegTrajectory | None, object, str | None]:
     try:
         traj = plan_segment(rig, profile, internal)
         design = design_segment(rig, traj, controller_name) if controller_name else None
@@ -172,7 +172,7 @@ class InlinePlanner:
     def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
         ticket = self._next
         self._next += 1
-        traj, design, error = _plan(self.rig, ticket, profile, internal, design_for)
+        traj, design, error = _plan(self.rig, profile, internal, design_for)
         self._done.append(PlanResult(ticket, traj, design, error))
         return ticket
 
@@ -230,7 +230,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
         _, ticket, profile, internal, controller_name = request
         path = None
         try:
-            traj, design, error = _plan(rig, ticket, profile, internal, controller_name)
+            traj, design, error = _plan(rig, profile, internal, controller_name)
             if traj is not None:
                 table = np.empty((len(traj), _WIDTH))
                 table[:, 0] = traj.t_s
