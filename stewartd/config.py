@@ -9,7 +9,14 @@ Validation is strict: an unknown key, a missing key, a wrong type (a string for 
 boolean for a number), a non-finite or non-positive physical quantity, a range whose ends are
 swapped, a neutral leg length outside the stroke, and joints that make the neutral pose singular
 are all rejected. :func:`load_rig` collects every problem and raises one :class:`ConfigError`
-naming the file, the key path and the reason of each.
+naming the file, the key path and the reason of each. A file that cannot be a rig file (larger
+than :data:`MAX_RIG_FILE_BYTES`, not UTF-8, not TOML, nested deeper than the parser follows) is
+one file-level problem saying where, never a traceback.
+
+Whether ``[daemon]``'s users and groups exist is a property of the machine, not of the file:
+:func:`system_problems` checks it (``stewartctl config check`` unless ``--no-system``) and
+:func:`permitted_ids` resolves them for the daemon. ``load_rig`` stays free of it, so that a rig
+file can be checked where the rig's users do not exist (CI).
 
 Pressures are gauge (Pa above atmosphere), as a rig's gauges read.
 """
@@ -17,7 +24,9 @@ Pressures are gauge (Pa above atmosphere), as a rig's gauges read.
 from __future__ import annotations
 
 import math
+import os
 import re
+import reprlib
 import tomllib
 from functools import cached_property
 from pathlib import Path
@@ -505,6 +514,17 @@ class RigConfig(_Section):
 _FIELD_PREFIX = re.compile(r"^([a-z_][a-z0-9_]*): (.*)$", re.S)
 _UNION_TAGS = {"parametric", "explicit"}
 
+#: the largest file :func:`load_rig` reads (a rig file is about 10 kB)
+MAX_RIG_FILE_BYTES = 1 << 20
+_TOO_DEEP = ("nests too deeply: arrays or inline tables nested deeper than the parser can "
+             "follow (a rig file nests two or three levels)")
+
+# A bad value is shown in its error bounded in length and depth: a value nested thousands of
+# levels deep (possible in a dict from elsewhere than TOML) would exhaust the recursion of repr().
+_shown = reprlib.Repr()
+_shown.maxlevel, _shown.maxstring, _shown.maxother = 4, 60, 60
+_shown.maxlist = _shown.maxtuple = 8
+
 
 def _key_path(loc: tuple) -> str:
     parts = []
@@ -541,7 +561,7 @@ def validation_problems(err: ValidationError) -> list[tuple[str, str]]:
             continue
         else:
             got = e.get("input")
-            shown = repr(got) if not isinstance(got, dict) else "a table"
+            shown = _shown.repr(got) if not isinstance(got, dict) else "a table"
             reason = f"{msg} (got {shown})"
         problems.append((_key_path(loc), reason))
     return problems
@@ -606,6 +626,8 @@ def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
         rig = RigConfig.model_validate(data)
     except ValidationError as err:
         raise ConfigError(source, validation_problems(err)) from None
+    except RecursionError:
+        raise ConfigError(source, [("", _TOO_DEEP)]) from None
     problems = validate_rig(rig)
     if problems:
         raise ConfigError(source, problems)
@@ -628,6 +650,9 @@ def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
         except tomllib.TOMLDecodeError:
             problems.append((key, f"{raw.strip()!r} is not a TOML value (quote strings)"))
             continue
+        except RecursionError:
+            problems.append((key, f"the value {_TOO_DEEP}"))
+            continue
         node = data
         parts = key.split(".")
         for part in parts[:-1]:
@@ -643,21 +668,132 @@ def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
     return data
 
 
+def _size(n: int) -> str:
+    for unit, scale in (("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= scale:
+            return f"{n / scale:.4g} {unit} ({n} bytes)"
+    return f"{n} bytes"
+
+
+def read_rig_text(path: str | Path) -> str:
+    """The text of a rig file: at most :data:`MAX_RIG_FILE_BYTES`, UTF-8 without a byte-order
+    mark. Raises :class:`ConfigError` with one file-level problem: unreadable, too large (refused
+    from its size before it is read; a file whose size is not known, such as a pipe, is read with
+    that bound), or not UTF-8 (the first bad byte, its line and column, and its byte offset)."""
+    source = str(path)
+    limit = MAX_RIG_FILE_BYTES
+    try:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size > limit:
+                raise ConfigError(source, [("", f"the file is {_size(size)}, above the "
+                                                f"{_size(limit)} limit of a rig file")])
+            data = fh.read(limit + 1)
+    except OSError as err:
+        raise ConfigError(source, [("", f"cannot read the file: {err.strerror or err}")]) from None
+    if len(data) > limit:  # grew since fstat, or a device or pipe with no size
+        raise ConfigError(source, [("", f"the file holds more than {_size(limit)}, the limit "
+                                        f"of a rig file")])
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        at = err.start
+        line_start = data.rfind(b"\n", 0, at) + 1
+        line = data.count(b"\n", 0, at) + 1
+        # the bytes before the first bad one are valid UTF-8: the column counts characters, as
+        # the TOML parser's columns do
+        column = len(data[line_start:at].decode("utf-8", errors="replace")) + 1
+        raise ConfigError(source, [("", f"not UTF-8 text: byte 0x{data[at]:02x} at line {line}, "
+                                        f"column {column} (offset {at})")]) from None
+    if text.startswith("\ufeff"):
+        raise ConfigError(source, [("", "not valid TOML: it starts with a byte-order mark "
+                                        "(U+FEFF); save it as UTF-8 without one")])
+    return text
+
+
 def load_rig(path: str | Path, overrides: list[str] | None = None) -> RigConfig:
     """Read and validate a rig configuration file, with optional ``key.path=VALUE`` overrides.
 
     Raises :class:`ConfigError` (a ``ValueError``) naming the file, and for each problem the key
-    path and the reason; a TOML syntax error names the line and column.
+    path and the reason; a TOML syntax error names the line and column, a file that is not UTF-8
+    the offending byte (:func:`read_rig_text`). Users and groups are not looked up here
+    (:func:`system_problems`).
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(str(path), [("", f"cannot read the file: {err.strerror or err}")]) from None
+    text = read_rig_text(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(str(path), [("", f"not valid TOML: {err}")]) from None
+    except RecursionError:
+        raise ConfigError(str(path), [("", _TOO_DEEP)]) from None
     if overrides:
         data = apply_overrides(data, overrides, str(path))
     return parse_rig(data, str(path))
+
+
+# ---------------------------------------------------------------------------------------------
+# Users and groups of [daemon] on this system (not part of loading: a file is valid anywhere)
+
+#: the largest uid or gid; 2**32 - 1 is (uid_t) -1, which means "unchanged" to chown(2)
+MAX_ID = 2**32 - 2
+_NUMBER = re.compile(r"[0-9]+")
+
+
+def _resolve(name: str, lookup, kind: str) -> tuple[int | None, str | None]:
+    """(id, None) or (None, reason). A name is looked up first; failing that, a decimal number
+    is taken as the id itself (it need not have an entry: the kernel checks numbers only). The
+    same rule as the command socket's group (stewartd.protocol)."""
+    try:
+        return lookup(name), None
+    except (KeyError, ValueError):  # ValueError: an embedded NUL, which no name has
+        pass
+    if _NUMBER.fullmatch(name):
+        number = int(name)
+        if number <= MAX_ID:
+            return number, None
+        return None, f"{kind} id {name} is out of range (at most {MAX_ID})"
+    return None, f"no {kind} {name!r} on this system"
+
+
+def _resolve_daemon(rig: RigConfig) -> tuple[frozenset[int], frozenset[int], list[tuple[str, str]]]:
+    import grp
+    import pwd
+
+    d = rig.daemon
+    problems: list[tuple[str, str]] = []
+    found: dict[str, set[int]] = {"user": set(), "group": set()}
+    user = lambda n: pwd.getpwnam(n).pw_uid  # noqa: E731
+    group = lambda n: grp.getgrnam(n).gr_gid  # noqa: E731
+    for key, names, lookup, kind in (
+            ("daemon.permitted_users", d.permitted_users, user, "user"),
+            ("daemon.permitted_groups", d.permitted_groups, group, "group")):
+        for i, name in enumerate(names):
+            number, reason = _resolve(name, lookup, kind)
+            if reason is None:
+                found[kind].add(number)
+            else:
+                problems.append((f"{key}[{i}]", reason))
+    if d.socket_group is not None:
+        _, reason = _resolve(d.socket_group, group, "group")
+        if reason is not None:
+            problems.append(("daemon.socket_group", reason))
+    return frozenset(found["user"]), frozenset(found["group"]), problems
+
+
+def system_problems(rig: RigConfig) -> list[tuple[str, str]]:
+    """What this system lacks for the rig's ``[daemon]`` section, as (key_path, reason): every
+    ``permitted_users`` entry must be a user (or a uid), every ``permitted_groups`` entry and
+    ``socket_group`` a group (or a gid). Empty when the daemon could start with these settings."""
+    return _resolve_daemon(rig)[2]
+
+
+def permitted_ids(rig: RigConfig,
+                  source: str = "<config>") -> tuple[frozenset[int], frozenset[int]]:
+    """(uids, gids) of ``daemon.permitted_users`` and ``daemon.permitted_groups`` on this system.
+    Raises :class:`ConfigError` naming ``source`` with every problem :func:`system_problems`
+    reports (``socket_group`` included), so that the daemon refuses to start with all of them."""
+    uids, gids, problems = _resolve_daemon(rig)
+    if problems:
+        raise ConfigError(source, problems)
+    return uids, gids

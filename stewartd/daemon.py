@@ -174,32 +174,52 @@ def _pose_si(pose) -> np.ndarray:
     return np.array([*pose[:3], *(math.radians(a) for a in pose[3:])])
 
 
-def _ids(names, lookup, kind: str) -> set[int]:
-    """Numeric ids of configured user or group names (a number is taken as an id)."""
-    out = set()
-    for name in names:
-        if name.isdigit():
-            out.add(int(name))
-            continue
-        try:
-            out.add(lookup(name))
-        except KeyError:
-            raise ServerSetupError(f"daemon.permitted_{kind}s: unknown {kind} {name!r}") from None
-    return out
-
-
 @dataclass
 class Subscription:
     decimation: int
     end_cycle: int | None  # the first cycle no longer sent (None: until the client leaves)
 
 
-class Daemon:
-    def __init__(self, rig, loop: ControlLoop, socket_path: str, clock: str = "realtime",
-                 config_text: str = ""):
-        import grp
-        import pwd
+def open_server(rig, socket_path: str) -> CommandServer:
+    """The command socket with the limits and permissions of ``[daemon]``; taken before the
+    board is opened (``stewartd`` start-up), it answers ``starting`` until a :class:`Daemon`
+    takes it over. Raises ``ConfigError`` (an unknown user or group), ``SocketInUse``."""
+    from stewartd.config import permitted_ids
 
+    d = rig.daemon
+    uids, gids = permitted_ids(rig, "daemon")
+    return CommandServer(socket_path, _starting, mode=d.socket_mode_bits, group=d.socket_group,
+                         permitted_uids=set(uids), permitted_gids=set(gids), **_limits(d))
+
+
+def _limits(d) -> dict:
+    """CommandServer's connection limits from ``[daemon]`` (defaults where the rig file has
+    none of them)."""
+    names = ("max_clients", "max_clients_per_uid", "idle_timeout_s", "frame_timeout_s",
+             "lane_timeout_s")
+    return {name: getattr(d, name) for name in names if hasattr(d, name)}
+
+
+def _starting(cmd, args, peer):
+    raise CommandRefused("starting", "stewartd is starting; try again in a moment")
+
+
+#: uploads one connection may hold (files) and their bytes in all
+MAX_UPLOADS_PER_CLIENT = 4
+DEFAULT_MAX_UPLOAD_BYTES = 16 << 20
+
+
+@dataclass
+class _Upload:
+    path: str
+    fd: int
+    size: int = 0
+    final: bool = False
+
+
+class Daemon:
+    def __init__(self, rig, loop: ControlLoop, socket_path: str | CommandServer, clock: str = "realtime",
+                 config_text: str = ""):
         self.rig = rig
         self.loop = loop
         self.clock = clock
@@ -207,11 +227,13 @@ class Daemon:
         self.period_s = 1.0 / rig.loop.rate_hz
         self.stats = LoopStats(Histogram(), Histogram())
         d = rig.daemon
-        self.server = CommandServer(
-            socket_path, self.handle, mode=d.socket_mode_bits, group=d.socket_group,
-            permitted_uids=_ids(d.permitted_users, lambda n: pwd.getpwnam(n).pw_uid, "user"),
-            permitted_gids=_ids(d.permitted_groups, lambda n: grp.getgrnam(n).gr_gid, "group"),
-            on_internal_error=self._internal_error)
+        self.server = (socket_path if isinstance(socket_path, CommandServer)
+                       else open_server(rig, socket_path))
+        self.server.set_handler(self.handle)
+        self.server._on_internal_error = self._internal_error
+        self.server._on_disconnect = self._disconnected
+        self.max_upload_bytes = getattr(d, "max_upload_bytes", DEFAULT_MAX_UPLOAD_BYTES)
+        self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
         self._stop = False
         self._ready_sent = False
@@ -231,7 +253,57 @@ class Daemon:
         self._last_lateness_s = 0.0
 
     def _internal_error(self, cmd, exc, peer) -> None:
-        log.error("internal_error", cmd=cmd, error=f"{type(exc).__name__}: {exc}", uid=peer.uid)
+        try:
+            text = f"{type(exc).__name__}: {str(exc)[:500]}"
+        except Exception:  # noqa: BLE001 (an exception whose str() fails)
+            text = type(exc).__name__
+        log.error("internal_error", cmd=cmd, error=text, uid=peer.uid if peer else None,
+                  exc_info=exc)
+
+    def _disconnected(self, client_id: int) -> None:
+        """A connection is gone: its uploads go (removed off the loop) and its subscription."""
+        self.subscriptions.pop(client_id, None)
+        uploads = self._uploads.pop(client_id, None)
+        if uploads:
+            for up in uploads.values():
+                os.close(up.fd)
+            self.loop.planner.discard([up.path for up in uploads.values()])
+
+    def _upload(self, args, peer) -> dict:
+        """A piece of a file for a later ``run`` on this connection, kept in a spool file of the
+        daemon's own (in shared memory, beside the plans)."""
+        from stewartd.planner import _shm_dir
+
+        mine = self._uploads.setdefault(peer.client_id, {})
+        up = mine.get(args.name)
+        if up is None:
+            if len(mine) >= MAX_UPLOADS_PER_CLIENT:
+                raise CommandRefused("rejected", f"a connection may hold {MAX_UPLOADS_PER_CLIENT} "
+                                     "uploads", "args.name")
+            if args.offset != 0:
+                raise CommandRefused("bad_args", f"a new upload starts at offset 0, not {args.offset}",
+                                     "args.offset")
+            import tempfile
+
+            fd, path = tempfile.mkstemp(prefix=f"stewartd-{os.getpid()}-upload-", suffix=".bin",
+                                        dir=_shm_dir())
+            up = mine[args.name] = _Upload(path, fd)
+        if up.final:
+            raise CommandRefused("rejected", f"upload {args.name[:60]!r} is complete already",
+                                 "args.name")
+        if args.offset != up.size:
+            raise CommandRefused("bad_args", f"upload {args.name[:60]!r} continues at offset "
+                                 f"{up.size}, not {args.offset}", "args.offset")
+        total = sum(u.size for u in mine.values()) + len(args.data)
+        if total > self.max_upload_bytes:
+            raise CommandRefused("rejected", f"uploads on one connection are limited to "
+                                 f"{self.max_upload_bytes} bytes (daemon.max_upload_bytes)",
+                                 "args.data")
+        if args.data:
+            os.write(up.fd, args.data)
+            up.size += len(args.data)
+        up.final = args.final
+        return {"name": args.name, "size": up.size, "final": up.final}
 
     # -- commands from the socket ------------------------------------------------------------
 
@@ -241,7 +313,7 @@ class Daemon:
             if cmd == "status":
                 out = loop.status()
                 out["loop"] = self.stats.as_dict()
-                out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["scenario"].name,
+                out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["name"],
                                "summarising": self._run["summary"] is not None}
                               if self._run is not None else None)
                 out["last_run"] = self.last_run
@@ -258,6 +330,8 @@ class Daemon:
                 return out
             if cmd == "subscribe":
                 return self._subscribe(args, peer)
+            if cmd == "upload":
+                return self._upload(args, peer)
             if cmd == "setpoint":
                 loop.setpoint(_pose_si(args.pose))
                 return {"state": loop.state.value}  # streamed: no log event per setpoint
@@ -301,7 +375,7 @@ class Daemon:
             log.error("planner_lost", reason=loop.planner_lost,
                       effect="plans are made in the loop from now on (tens of ms each); restart the daemon")
             loop.planner_lost = None
-        for ticket, ok, message, samples, duration_s in loop.plans_done:
+        for ticket, ok, message, samples, duration_s, info in loop.plans_done:
             entry = self._waiting.pop(ticket, None)
             if entry is None:  # the loop's own segments (engage, park, a fault's fade or park)
                 if not ok and not message.startswith("cancelled"):
@@ -321,6 +395,8 @@ class Daemon:
                 self.server.fail(d, "cancelled" if message.startswith("cancelled") else "rejected", message)
                 continue
             if run is not None:
+                if info:
+                    run.update(info)
                 self._begin_run(run)
                 self.server.complete(d, {"state": self.loop.state.value, "samples": samples,
                                          "duration_s": duration_s})
@@ -341,6 +417,7 @@ class Daemon:
         now = self.tap.blocks * self.tap.block_cycles + self.tap.i  # cycles the tap has stored
         end = None if args.duration_s is None else now + int(math.ceil(args.duration_s / self.period_s))
         self.subscriptions[peer.client_id] = Subscription(args.decimation, end)
+        self.server.mark_busy(peer.client_id, True)
         meta = {"rig": self.rig.rig.name, "rate_hz": self.rig.loop.rate_hz,
                 "decimation": args.decimation, "clock": self.clock,
                 "state_codes": {s.value: c for s, c in STATE_CODES.items()},
@@ -356,6 +433,7 @@ class Daemon:
         for cid, sub in list(self.subscriptions.items()):
             if sub.end_cycle is not None and first >= sub.end_cycle:
                 self.server.push(cid, {"telemetry_end": {"reason": "duration"}})
+                self.server.mark_busy(cid, False)
                 del self.subscriptions[cid]
                 continue
             if sub.decimation not in frames:
@@ -366,35 +444,28 @@ class Daemon:
 
     def _start_run(self, args, peer) -> dict | Deferred:
         """Run a scenario's profile (its plant overrides and faults are for SIL runs of
-        ``stewartctl sim`` and are ignored here). The profile is built and planned, and a
-        robust law designed for it, where plans are made (``ProfileRecipe``); the reply comes
-        with the plan."""
-        import tomllib
-
-        from stewartd.scenario import BUILT_IN, check_rig, load_scenario, parse_scenario
-
-        text = args.scenario
-        if text in BUILT_IN:
-            sc = load_scenario(text)
-        else:
-            try:
-                sc = parse_scenario(tomllib.loads(text), "<run request>", "request")
-            except tomllib.TOMLDecodeError as err:
-                raise CommandRefused("bad_args", f"scenario is neither a built-in name nor TOML: {err}",
-                                     "args.scenario") from None
-        check_rig(sc, self.rig)
-        duration = args.duration_s if args.duration_s is not None else sc.duration_s
+        ``stewartctl sim`` and are ignored here). Nothing of the request is parsed here: the
+        scenario text is parsed and checked, the profile built (from this connection's finished
+        uploads for a CSV) and planned, and a robust law designed for it, where plans are made
+        (``ProfileRecipe``); the reply comes with the plan."""
         from stewartd.planner import ProfileRecipe
 
-        # built where it is planned (a CSV of minutes takes ~0.2 s to read: not in the loop);
-        # redesign: a robust law gets the bounds of this profile, as `stewartctl sim` gives it
-        recipe = ProfileRecipe(sc, self.rig.trajectory.ramp_s, duration, tuple(self.loop.pose_cmd.tolist()))
+        mine = self._uploads.get(peer.client_id, {})
+        taken = {name: up for name, up in mine.items() if up.final}
+        recipe = ProfileRecipe(args.scenario, self.rig.trajectory.ramp_s, args.duration_s,
+                               tuple(self.loop.pose_cmd.tolist()), self.rig.rig.name,
+                               tuple((name, up.path) for name, up in taken.items()))
+        # (refused at once if the loop is not at rest; the uploads stay for another try)
         ticket = self.loop.run(recipe, redesign=True)
-        log.info("command_accepted", cmd="run", uid=peer.uid, scenario=sc.name, duration_s=duration)
-        run = {"scenario": sc, "duration_s": duration}
+        for name, up in taken.items():  # the plan has them now (and removes them)
+            os.close(up.fd)
+            del mine[name]
+        log.info("command_accepted", cmd="run", uid=peer.uid, duration_s=args.duration_s)
+        run = {"name": "request", "excited_axes": {}, "duration_s": args.duration_s}
         if ticket is not None:
             self.last_run = None
             return self._defer(ticket, "run", run)
+        run.update(self.loop.last_plan_info or {})
         self._begin_run(run)
         traj = self.loop.trajectory
         return {"state": self.loop.state.value, "samples": len(traj), "duration_s": float(traj.t_s[-1])}
@@ -410,7 +481,7 @@ class Daemon:
         self._run = {**run, "k": 0, "n": n, "t": traj.t_s, "path": path, "table": table,
                      "summary": None}
         self.last_run = None
-        log.info("run_started", scenario=run["scenario"].name, duration_s=run["duration_s"],
+        log.info("run_started", scenario=run["name"], duration_s=run["duration_s"],
                  design=self.loop.controller.design.summary()["region"] if self.loop.controller.design else None)
 
     def _record_run(self) -> None:
@@ -419,11 +490,11 @@ class Daemon:
             try:
                 got = self.loop.planner.poll_summary()
             except ValueError as err:  # the planning process died: no summary, say why
-                got = (r["summary"], {"scenario": r["scenario"].name, "axes": {}, "note": str(err)})
+                got = (r["summary"], {"scenario": r["name"], "axes": {}, "note": str(err)})
             if got is not None and got[0] == r["summary"]:
                 self.last_run = got[1]
                 self._run = None
-                log.info("run_finished", scenario=r["scenario"].name, state=self.loop.state.value,
+                log.info("run_finished", scenario=r["name"], state=self.loop.state.value,
                          completed=got[1].get("completed"))
             return
         k = r["k"]
@@ -436,16 +507,28 @@ class Daemon:
         if r["k"] >= r["n"] or not self.loop.busy:
             r["table"].flush()
             r["table"] = None  # unmapped; the planner reads the file
-            sc = r["scenario"]
             try:
-                r["summary"] = self.loop.planner.summarise(r["path"], r["k"], sc.name, sc.excited_axes(),
+                r["summary"] = self.loop.planner.summarise(r["path"], r["k"], r["name"], r["excited_axes"],
                                                            r["duration_s"], r["k"] >= r["n"])
             except ValueError as err:
-                self.last_run = {"scenario": sc.name, "axes": {}, "note": str(err)}
+                self.last_run = {"scenario": r["name"], "axes": {}, "note": str(err)}
                 self._run = None
 
     def request_stop(self, *_):
         self._stop = True
+
+    def _at_rest(self) -> bool:
+        """Nothing under control any more: valves at null (OFF, STANDBY, ESTOP, a stopped or
+        parked fault)."""
+        loop = self.loop
+        return (loop.state in (State.OFF, State.STANDBY, State.ESTOP)
+                or (loop.state is State.FAULT and not loop.regulating_fault))
+
+    def _parking_now(self) -> bool:
+        """On its way to the settled pose (a park, or a fault's park)."""
+        loop = self.loop
+        return loop.busy and (loop.state is State.PARKING
+                              or (loop.state is State.FAULT and loop._after is State.STANDBY))
 
     # -- the clock ------------------------------------------------------------------------------
 
@@ -493,22 +576,31 @@ class Daemon:
         st = self.stats
         next_ns = time.monotonic_ns()
         parking = False
+        next_try = 0
+        attempts = 0
         try:
             while True:
-                if self._stop and not parking:
-                    parking = True
-                    sd_notify("STOPPING=1")
-                    log.info("stopping", state=self.loop.state.value)
-                    try:
-                        if self.loop.state in (State.ENGAGED, State.ENGAGING):
-                            self.loop.park()
-                        elif self.loop.regulating_fault:  # a hold or a fade: park it too
-                            self.loop.park_from_fault()
-                    except (LoopRefused, ValueError) as err:  # cannot plan the park: hold
-                        log.error("park_on_stop_refused", reason=str(err))
-                if parking and self.loop.state not in (State.PARKING, State.ENGAGING, State.ENGAGED) \
-                        and not (self.loop.regulating_fault and self.loop.busy):
-                    break
+                if self._stop:
+                    if not parking:
+                        parking = True
+                        sd_notify("STOPPING=1")
+                        log.info("stopping", state=self.loop.state.value)
+                    if self._at_rest():
+                        log.info("stopped_at_rest", state=self.loop.state.value, park_attempts=attempts)
+                        break
+                    if st.cycles >= next_try and not self._parking_now():
+                        # bring it to rest; if that cannot start, hold and try again each second
+                        attempts += 1
+                        next_try = st.cycles + int(self.rig.loop.rate_hz)
+                        try:
+                            if self.loop.state in (State.ENGAGED, State.ENGAGING):
+                                self.loop.park()
+                            elif self.loop.regulating_fault:  # a hold or a fade: park it too
+                                self.loop.park_from_fault()
+                            log.info("park_on_stop", attempt=attempts, state=self.loop.state.value)
+                        except (LoopRefused, ValueError) as err:
+                            log.error("park_on_stop_refused", attempt=attempts, reason=str(err),
+                                      effect="holding; trying again in 1 s")
                 if max_cycles is not None and st.cycles >= max_cycles:
                     break
                 wake = time.monotonic_ns()

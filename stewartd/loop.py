@@ -87,6 +87,72 @@ class MoveProfile(Profile):
         return (self.a + np.outer(s, d), np.outer(ds / T, d), np.outer(dds / T**2, d))
 
 
+class LiveMove:
+    """The loop's own moves (engage, park, a fault's fade or park): a quintic smoothstep from
+    pose ``a`` to pose ``b`` over ``duration_s``, evaluated in the cycle that follows it (one
+    ``jacobian_and_derivative``, about 30 us) rather than sampled in advance. So these moves
+    never wait for the planning process: the platform can be brought to rest whatever state
+    the planner is in. Sample ``k`` is at ``k / rate_hz`` (the last at ``duration_s``), as
+    :func:`stewartd.trajectory.sample` would sample the same :class:`MoveProfile`.
+
+    :meth:`check` refuses a move that would bring a leg within the cushion margin or exceed the
+    leg speed limit (the checks the planner made for these moves), on a coarse sampling of
+    the path: the quintic's speed peaks smoothly mid-move, so 65 points see it within 0.1 %.
+    """
+
+    __slots__ = ("a", "b", "d", "duration_s", "rate_hz", "n", "y_end", "_solver")
+
+    def __init__(self, rig: "RigConfig", a, b, duration_s: float):
+        from stewartd.trajectory import sample_times
+
+        self.a = np.array(a, dtype=float)
+        self.b = np.array(b, dtype=float)
+        self.d = self.b - self.a
+        self.duration_s = float(duration_s)
+        self.rate_hz = float(rig.loop.rate_hz)
+        self.n = len(sample_times(self.duration_s, self.rate_hz))
+        self._solver = rig.solver
+        self.y_end = self._solver.inverse(self.b)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def check(self, rig: "RigConfig") -> None:
+        """Raise ``ValueError`` (saying which limit) when the move may not be made."""
+        from stewartd.kinematics import inverse_many, jacobian_many
+
+        if not (np.all(np.isfinite(self.d)) and math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError("the move is not finite")
+        s, ds, _ = smoothstep(np.linspace(0.0, 1.0, 65))
+        poses = self.a + np.outer(s, self.d)
+        y = inverse_many(rig, poses)
+        m = rig.supervisor.cushion_margin_m
+        lo, hi = rig.legs.min_length_m + m, rig.legs.max_length_m - m
+        if not np.all(np.isfinite(y)) or y.min() < lo or y.max() > hi:
+            raise ValueError("the move would bring a leg within the cushion margin")
+        speed = np.abs(np.einsum("nij,nj->ni", jacobian_many(rig, poses),
+                                 np.outer(ds / self.duration_s, self.d)))
+        if speed.max() > rig.workspace.max_leg_speed_m_s * 1.001:
+            raise ValueError("the move would exceed the leg speed limit")
+
+    def at(self, k: int):
+        """(y_d, yd_d, ydd_d, pose) of sample ``k``."""
+        T = self.duration_s
+        t = k / self.rate_hz if k < self.n - 1 else T
+        x = t / T
+        if x >= 1.0:
+            x = 1.0
+        x2 = x * x
+        S = min(x2 * x * (10.0 + x * (-15.0 + 6.0 * x)), 1.0)
+        dS = 30.0 * x2 * (1.0 - x) ** 2 / T
+        ddS = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / (T * T)
+        d = self.d
+        pose = self.a + S * d
+        rate = dS * d
+        y, J, Jd = self._solver.jacobian_and_derivative(pose, rate)
+        return y, J @ rate, J @ (ddS * d) + Jd @ rate, pose
+
+
 def settled_pose(rig: "RigConfig") -> np.ndarray:
     """The parked pose: level, centred, each leg 5 mm above the supervisor's cushion margin."""
     target = rig.legs.min_length_m + rig.supervisor.cushion_margin_m + 0.005
@@ -129,7 +195,10 @@ class ControlLoop:
         self._pending_cycles = 0
         self._plan_timeout_cycles = int(PLAN_TIMEOUT_S * rig.loop.rate_hz)
         #: answers to plans (ticket, ok, message, samples, duration_s), for the daemon's replies
-        self.plans_done: list[tuple[int, bool, str, int, float]] = []
+        #: (ticket, ok, message, samples, duration_s, info): info is a run's scenario (name,
+        #: excited_axes, duration_s) or None
+        self.plans_done: list[tuple[int, bool, str, int, float, dict | None]] = []
+        self.last_plan_info: dict | None = None  #: info of the last plan taken
         self.dt_s = 1.0 / rig.loop.rate_hz
         self.estimator = estimator or VelocityEstimator(rig, self.dt_s)
         self.supervisor = supervisor or Supervisor(rig, self.dt_s)
@@ -171,6 +240,15 @@ class ControlLoop:
         is returned. With the planning process the request goes out and its ticket is returned:
         the loop holds where it is until the answer comes (:meth:`_take_plan`), and the answer
         lands in :attr:`plans_done`. ``redesign``: the robust law gets bounds for this profile."""
+        if internal:  # the loop's own moves: followed live, never planned (LiveMove)
+            move = LiveMove(self.rig, profile.a, profile.b, profile.duration_s)
+            try:
+                move.check(self.rig)
+            except ValueError as err:
+                raise CommandRefused(self.state, str(err)) from None
+            self._cancel("replaced by a new motion")
+            self._traj, self._k, self._after = move, 0, after
+            return None
         design_for = self._standing.name if redesign and self._standing.needs_design else None
         try:
             ticket = self.planner.submit(profile, internal, design_for)
@@ -196,7 +274,7 @@ class ControlLoop:
     def _cancel(self, reason: str) -> None:
         """Drop the plan being waited for; its command is answered as cancelled."""
         if self._pending is not None:
-            self.plans_done.append((self._pending[0], False, f"cancelled: {reason}", 0, 0.0))
+            self.plans_done.append((self._pending[0], False, f"cancelled: {reason}", 0, 0.0, None))
             self._pending = None
         self._end_segment()
 
@@ -211,7 +289,7 @@ class ControlLoop:
         self.planner_lost = why
 
     def _refused(self, ticket: int, error: str) -> None:
-        self.plans_done.append((ticket, False, error, 0, 0.0))
+        self.plans_done.append((ticket, False, error, 0, 0.0, None))
         if self.state is State.ENGAGING:
             self.state = State.STANDBY
         elif self.state is State.PARKING:
@@ -231,7 +309,9 @@ class ControlLoop:
         if result.design is not None:
             self.controller = type(self._standing)(self.rig, result.design)
         self._traj, self._k, self._after = result.traj, 0, after
-        self.plans_done.append((ticket, True, "", len(result.traj), float(result.traj.t_s[-1])))
+        self.last_plan_info = result.info
+        self.plans_done.append((ticket, True, "", len(result.traj), float(result.traj.t_s[-1]),
+                                result.info))
 
     def transfer_time_s(self, a, b) -> float:
         """Time for a quintic move from pose a to pose b that the hydraulics can follow: no leg
@@ -451,7 +531,7 @@ class ControlLoop:
         except (ValueError, CommandRefused) as err:
             self._traj = None  # cannot plan a way back: hold where we are
             self._pending = None
-            self.plans_done.append((0, False, f"the fault's move cannot be planned: {err}", 0, 0.0))
+            self.plans_done.append((0, False, f"the fault's move cannot be planned: {err}", 0, 0.0, None))
 
     def _poll_plan(self) -> None:
         """A plan is pending with the planning process: take its answer if it has come, give
@@ -464,7 +544,7 @@ class ControlLoop:
             self._planner_lost(str(err))
             self.planner.submit(profile, internal, design_for)
             r = self.planner.poll()
-            result = type(r)(ticket, r.traj, r.design, r.error)
+            result = type(r)(ticket, r.traj, r.design, r.error, r.info)
         if result is not None:
             self._take_plan(result)
         elif self._pending_cycles > self._plan_timeout_cycles:
@@ -505,11 +585,15 @@ class ControlLoop:
                 k = self._k
                 if k >= n:
                     k = n - 1
-                y_d, yd_d, ydd_d = traj.y_d[k], traj.yd_d[k], traj.ydd_d[k]
-                self.pose_cmd[:] = traj.pose[k]
+                if traj.__class__ is LiveMove:
+                    y_d, yd_d, ydd_d, pose_k = traj.at(k)
+                    self.pose_cmd[:] = pose_k
+                else:
+                    y_d, yd_d, ydd_d = traj.y_d[k], traj.yd_d[k], traj.ydd_d[k]
+                    self.pose_cmd[:] = traj.pose[k]
                 self._k += 1
                 if self._k >= n:
-                    self._hold_y = traj.y_d[-1].copy()
+                    self._hold_y = (traj.y_end if traj.__class__ is LiveMove else traj.y_d[-1]).copy()
                     after = self._after
                     self._traj = None
                     self._end_segment()  # a run's own design ends with the run

@@ -73,17 +73,60 @@ def summarise_record(path: str, k: int, name: str, excited_axes: dict, end_s: fl
 
 @dataclass(frozen=True)
 class ProfileRecipe:
-    """A scenario's profile, to be built where it is planned: reading a CSV of minutes of
-    motion takes hundreds of milliseconds, which must not happen in the loop's thread. It must
-    start at ``start_pose`` (the commanded pose when the run was asked for)."""
+    """A ``run`` request's scenario, parsed and built where it is planned: a scenario TOML is
+    parsed and validated there (a large or deeply nested one costs milliseconds, or raises
+    RecursionError, in the loop's thread), and a CSV of minutes of motion takes hundreds of
+    milliseconds to read. The profile must start at ``start_pose`` (the commanded pose when the
+    run was asked for).
 
-    scenario: object
+    ``scenario`` is a built-in name or the text of a scenario TOML; ``uploads`` pairs the name a
+    scenario's ``profile.csv`` gives with the daemon's own spool file of that ``upload`` (the
+    daemon never opens a path a client names); ``duration_s`` None means the scenario's;
+    ``rig_name`` refuses a scenario written for another rig. The spool files are removed once
+    read (here, off the loop: a file of megabytes takes a while to free)."""
+
+    scenario: object  # str (a run request) or a parsed Scenario (stewartctl sim, tests)
     ramp_s: float
-    duration_s: float
+    duration_s: float | None
     start_pose: tuple
+    rig_name: str = ""
+    uploads: tuple = ()
 
-    def build(self) -> Profile:
-        return self.scenario.build_profile(self.ramp_s, self.duration_s)
+    def build(self) -> "tuple[Profile, dict]":
+        """The profile and what the daemon needs of the scenario (``name``, ``excited_axes``,
+        ``duration_s``). Raises ``ValueError`` (ScenarioError, TrajectoryError, PlanRefused)
+        naming the key, line or field."""
+        from stewartd.scenario import ScenarioError, scenario_from_request
+        from stewartd.trajectory import TrajectoryError
+
+        try:
+            sc = (scenario_from_request(self.scenario) if isinstance(self.scenario, str)
+                  else self.scenario)
+            if self.rig_name and sc.rig is not None and sc.rig != self.rig_name:
+                raise ScenarioError(f"{sc.source}: rig: scenario {sc.name!r} is for rig {sc.rig!r}, "
+                                    f"the configuration is {self.rig_name!r}")
+            duration = sc.duration_s if self.duration_s is None else self.duration_s
+            files = dict(self.uploads)
+            if isinstance(self.scenario, str) and sc.profile.csv is not None:
+                if sc.profile.csv not in files:
+                    raise ScenarioError(
+                        f"{sc.source}: profile.csv: {sc.profile.csv[:80]!r} was not uploaded with "
+                        "the request (the daemon opens no file a client names: `stewartctl run "
+                        "FILE.toml` uploads the CSV the scenario names)")
+                try:
+                    profile = sc.build_profile(self.ramp_s, duration, files=files)
+                except TrajectoryError as err:  # name the client's file, not the spool file
+                    raise TrajectoryError(str(err).replace(files[sc.profile.csv],
+                                                           sc.profile.csv[:80])) from None
+            else:
+                profile = sc.build_profile(self.ramp_s, duration)
+        finally:
+            for _name, path in self.uploads:
+                try:
+                    os.unlink(path)
+                except OSError:
+                    pass
+        return profile, {"name": sc.name, "excited_axes": sc.excited_axes(), "duration_s": duration}
 
 
 @dataclass(frozen=True)
@@ -92,6 +135,7 @@ class PlanResult:
     traj: LegTrajectory | None
     design: "Design | None"
     error: str | None
+    info: dict | None = None  #: a run's scenario: name, excited_axes, duration_s
 
 
 def plan_segment(rig: "RigConfig", profile: Profile, internal: bool) -> LegTrajectory:
@@ -100,12 +144,20 @@ def plan_segment(rig: "RigConfig", profile: Profile, internal: bool) -> LegTraje
     speed and acceleration); the loop's own engage, park and fade segments leave the pose-limit
     box by design (the settled pose sits low), so they are checked in leg space only, against
     the cushion margin and the leg speed limit. Raises :class:`PlanRefused`."""
+    return plan_with_info(rig, profile, internal)[0]
+
+
+def plan_with_info(rig: "RigConfig", profile, internal: bool) -> tuple[LegTrajectory, dict | None]:
+    """:func:`plan_segment`, and for a :class:`ProfileRecipe` what it says of its scenario."""
+    info = None
     if isinstance(profile, ProfileRecipe):
         recipe = profile
         try:
-            profile = recipe.build()
+            profile, info = recipe.build()
         except OSError as err:
-            raise PlanRefused(f"cannot read the profile: {err}") from None
+            raise PlanRefused(f"cannot read the profile: {err.strerror or err}") from None
+        except RecursionError:
+            raise PlanRefused("the scenario nests too deeply") from None
         start = profile.evaluate(np.array([0.0]))[0][0]
         if np.abs(start - np.asarray(recipe.start_pose)).max() > 1e-6:
             raise PlanRefused("the profile must start at the commanded pose (neutral)")
@@ -122,7 +174,7 @@ def plan_segment(rig: "RigConfig", profile: Profile, internal: bool) -> LegTraje
             check_trajectory(rig, traj)
         except ValueError as err:
             raise PlanRefused(str(err)) from None
-    return traj
+    return traj, info
 
 
 def design_segment(rig: "RigConfig", traj: LegTrajectory, controller_name: str) -> "Design":
@@ -139,13 +191,20 @@ def design_segment(rig: "RigConfig", traj: LegTrajectory, controller_name: str) 
     return design
 
 
-def _plan(rig, profile, internal, controller_name) -> tuple[LegTrajectory | None, object, str | None]:
+def _plan(rig, profile, internal, controller_name
+          ) -> tuple[LegTrajectory | None, object, str | None, dict | None]:
+    """Plan a request; every failure is an answer (traj None, error): the words of a refusal,
+    or for anything unexpected its type only (the details are not for the client)."""
     try:
-        traj = plan_segment(rig, profile, internal)
+        traj, info = plan_with_info(rig, profile, internal)
         design = design_segment(rig, traj, controller_name) if controller_name else None
-        return traj, design, None
+        return traj, design, None, info
     except (ValueError, ArithmeticError) as err:
-        return None, None, str(err)
+        return None, None, str(err), None
+    except RecursionError:
+        return None, None, "the request nests too deeply", None
+    except Exception as err:  # noqa: BLE001 (MemoryError, a bug: still an answer)
+        return None, None, f"cannot plan this request ({type(err).__name__})", None
 
 
 class InlinePlanner:
@@ -172,9 +231,17 @@ class InlinePlanner:
     def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
         ticket = self._next
         self._next += 1
-        traj, design, error = _plan(self.rig, profile, internal, design_for)
-        self._done.append(PlanResult(ticket, traj, design, error))
+        traj, design, error, info = _plan(self.rig, profile, internal, design_for)
+        self._done.append(PlanResult(ticket, traj, design, error, info))
         return ticket
+
+    def discard(self, paths) -> None:
+        """Remove files the loop no longer needs (uploads nobody ran)."""
+        for path in paths:
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
 
     def poll(self) -> PlanResult | None:
         return self._done.pop(0) if self._done else None
@@ -227,10 +294,14 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
             except Exception as err:  # noqa: BLE001 (the daemon must get an answer)
                 conn.send(("summary", ticket, {"note": f"no summary: {type(err).__name__}: {err}"}))
             continue
+        if request[0] == "discard":
+            InlinePlanner.discard(None, request[1])
+            continue
         _, ticket, profile, internal, controller_name = request
         path = None
+        info = None
         try:
-            traj, design, error = _plan(rig, profile, internal, controller_name)
+            traj, design, error, info = _plan(rig, profile, internal, controller_name)
             if traj is not None:
                 table = np.empty((len(traj), _WIDTH))
                 table[:, 0] = traj.t_s
@@ -246,7 +317,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
                 except OSError:
                     pass
             traj, design, error, path = None, None, f"cannot plan: {type(err).__name__}: {err}", None
-        conn.send(("plan", ticket, path, design, error))
+        conn.send(("plan", ticket, path, design, error, info))
 
 
 def _mapped_trajectory(path: str) -> LegTrajectory:
@@ -298,6 +369,14 @@ class ProcessPlanner:
     def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
         return self._send(lambda t: ("plan", t, profile, internal, design_for))
 
+    def discard(self, paths) -> None:
+        """Remove files the loop no longer needs (uploads nobody ran), in the child: freeing a
+        file of megabytes takes a while."""
+        try:
+            self._conn.send(("discard", tuple(paths)))
+        except (OSError, ValueError):
+            InlinePlanner.discard(None, paths)
+
     def summarise(self, path: str, k: int, name: str, excited_axes: dict, end_s: float,
                   completed: bool) -> int:
         return self._send(lambda t: ("summary", t, (path, k, name, excited_axes, end_s, completed)))
@@ -318,9 +397,9 @@ class ProcessPlanner:
         self._drain()
         if not self._plans:
             return None
-        ticket, path, design, error = self._plans.pop(0)
+        ticket, path, design, error, info = self._plans.pop(0)
         traj = _mapped_trajectory(path) if path is not None else None
-        return PlanResult(ticket, traj, design, error)
+        return PlanResult(ticket, traj, design, error, info)
 
     def poll_summary(self) -> tuple[int, dict] | None:
         """The next run summary ``(ticket, summary)``, or None (never blocks)."""

@@ -241,16 +241,30 @@ class FrameDecoder:
     :meth:`next_frame` do the same one frame at a time, so that a caller can decode only as
     many frames as it will handle. A length prefix above ``max_frame_bytes`` raises
     :class:`FrameTooLarge` as soon as the 4 bytes are in; a payload that is not msgpack, or not
-    a map, raises :class:`BadFrame`. After either, the stream is out of step and the decoder
-    raises the same error again on every call.
+    a map, raises :class:`BadFrame`. With ``limits`` (the daemon's side: untrusted input) a
+    payload is first walked by :func:`check_structure` and refused before msgpack builds
+    anything; msgpack's own length limits back that up. After an error the stream is out of
+    step and the decoder raises the same error again on every call.
+
+    The decoder keeps the error's kind and words, not the exception: a stored exception holds
+    its traceback, whose frames hold the decoder, a reference cycle that only the garbage
+    collector frees (and the daemon's loop runs with the collector frozen).
     """
 
-    def __init__(self, max_frame_bytes: int):
+    def __init__(self, max_frame_bytes: int, limits: "Limits | None" = None):
         if max_frame_bytes <= 0:
             raise ValueError(f"max_frame_bytes must be positive, got {max_frame_bytes}")
         self.max_frame_bytes = max_frame_bytes
+        self.limits = limits
         self._buf = bytearray()
-        self._error: ProtocolError | None = None
+        self._error: tuple | None = None  # (exception class, args)
+        self.last_length = 0  #: payload bytes of the frame :meth:`next_frame` returned last
+        if limits is not None:
+            self._unpack_limits = dict(max_str_len=max_frame_bytes, max_bin_len=max_frame_bytes,
+                                       max_array_len=limits.max_length,
+                                       max_map_len=limits.max_length, max_ext_len=0)
+        else:
+            self._unpack_limits = {}
 
     @property
     def buffered(self) -> int:
@@ -258,34 +272,44 @@ class FrameDecoder:
         return len(self._buf)
 
     def append(self, data: bytes) -> None:
-        """Buffer bytes from the stream without decoding them."""
-        self._buf += data
+        """Buffer bytes from the stream without decoding them (none after an error)."""
+        if self._error is None:
+            self._buf += data
+
+    def _fail(self, cls, *args):
+        self._error = (cls, args)
+        self._buf = bytearray()  # nothing after a bad frame is ever decoded
+        return cls(*args)
 
     def next_frame(self) -> dict | None:
         """The next complete frame, or ``None`` when no complete frame is buffered."""
         if self._error is not None:
-            raise self._error
+            cls, args = self._error
+            raise cls(*args)
         buf = self._buf
         if len(buf) < 4:
             return None
         (length,) = _PREFIX.unpack_from(buf, 0)
         if length > self.max_frame_bytes:
-            self._error = FrameTooLarge(length, self.max_frame_bytes)
-            raise self._error
+            raise self._fail(FrameTooLarge, length, self.max_frame_bytes)
         end = 4 + length
         if len(buf) < end:
             return None
         payload = bytes(buf[4:end])
         del buf[:end]
+        if self.limits is not None:
+            problem = check_structure(payload, self.limits)
+            if problem is not None:
+                raise self._fail(BadFrame, f"payload of {length} bytes refused: {problem}")
         try:
-            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, **self._unpack_limits)
         except Exception as exc:  # msgpack raises several types for bad input; all mean the same
-            self._error = BadFrame(f"payload of {length} bytes is not valid msgpack "
-                                   f"({type(exc).__name__}: {exc})")
-            raise self._error from None
+            message = f"payload of {length} bytes is not valid msgpack ({type(exc).__name__})"
+            del exc
+            raise self._fail(BadFrame, message) from None
         if not isinstance(obj, dict):
-            self._error = BadFrame(f"payload is a msgpack {type(obj).__name__}, not a map")
-            raise self._error
+            raise self._fail(BadFrame, f"payload is a msgpack {type(obj).__name__}, not a map")
+        self.last_length = length
         return obj
 
     def feed(self, data: bytes) -> list[dict]:
@@ -302,6 +326,124 @@ class FrameDecoder:
             if obj is None:
                 return frames
             frames.append(obj)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bounded decoding
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a frame may hold, checked on its bytes before msgpack builds a single object
+    (:func:`check_structure`): the walk stops at the first excess, so its cost is bounded by
+    ``max_items`` whatever the frame's size.
+
+    The defaults fit every request (the deepest is ``{"args": {"pose": [...]}}``, depth 3; the
+    widest a six-element pose) with room to spare; ``max_frame_bytes`` is the length prefix's
+    limit and bounds every string and byte string."""
+
+    max_frame_bytes: int = 4096
+    max_depth: int = 4
+    max_items: int = 64  #: scalars and containers, map keys included
+    max_length: int = 16  #: entries of one map, elements of one array
+
+
+_SCALAR_WIDTH = {0xc0: 0, 0xc2: 0, 0xc3: 0, 0xca: 4, 0xcb: 8, 0xcc: 1, 0xcd: 2, 0xce: 4,
+                 0xcf: 8, 0xd0: 1, 0xd1: 2, 0xd2: 4, 0xd3: 8}
+_STR8, _STR16, _STR32 = 0xd9, 0xda, 0xdb
+_BIN8, _BIN16, _BIN32 = 0xc4, 0xc5, 0xc6
+_ARRAY16, _ARRAY32, _MAP16, _MAP32 = 0xdc, 0xdd, 0xde, 0xdf
+_EXT = frozenset((0xc7, 0xc8, 0xc9, 0xd4, 0xd5, 0xd6, 0xd7, 0xd8))
+
+
+def check_structure(payload: bytes, limits: Limits) -> str | None:
+    """Walk the msgpack ``payload`` without decoding it; return None when it is one value
+    within ``limits`` (a map at the top, string keys, no extension types, nothing after it),
+    else what is wrong with it, in words (never an echo of the content).
+
+    Iterative, with an explicit stack: no input can make it recurse, and it looks at most
+    ``limits.max_items`` values."""
+    n = len(payload)
+    if n == 0:
+        return "the payload is empty"
+    pos = 0
+    items = 0
+    # stack of [values left in the container, is_map, next value is a key]
+    stack: list[list] = []
+    top = True
+    while True:
+        if stack:
+            frame = stack[-1]
+            if frame[0] == 0:
+                stack.pop()
+                continue
+            frame[0] -= 1
+            want_key = frame[1] and frame[2]
+            if frame[1]:
+                frame[2] = not frame[2]
+        elif not top:
+            break
+        else:
+            want_key = False
+        if pos >= n:
+            return f"the payload ends inside a value (at byte {pos})"
+        items += 1
+        if items > limits.max_items:
+            return f"more than {limits.max_items} values"
+        b = payload[pos]
+        pos += 1
+        length = -1  # for a container
+        is_map = False
+        is_str = False
+        skip = 0
+        if b <= 0x7f or b >= 0xe0:
+            pass
+        elif b <= 0x8f:
+            length, is_map = b & 0x0f, True
+        elif b <= 0x9f:
+            length = b & 0x0f
+        elif b <= 0xbf:
+            skip, is_str = b & 0x1f, True
+        elif b in _SCALAR_WIDTH:
+            skip = _SCALAR_WIDTH[b]
+        elif b in (_STR8, _STR16, _STR32, _BIN8, _BIN16, _BIN32):
+            width = 1 << ((b - _STR8) if b >= _STR8 else (b - _BIN8))
+            if pos + width > n:
+                return f"the payload ends inside a length (at byte {pos})"
+            skip = int.from_bytes(payload[pos:pos + width], "big")
+            pos += width
+            is_str = b >= _STR8
+        elif b in (_ARRAY16, _ARRAY32, _MAP16, _MAP32):
+            width = 2 if b in (_ARRAY16, _MAP16) else 4
+            if pos + width > n:
+                return f"the payload ends inside a length (at byte {pos})"
+            length = int.from_bytes(payload[pos:pos + width], "big")
+            pos += width
+            is_map = b >= _MAP16
+        elif b in _EXT:
+            return "msgpack extension types are not accepted"
+        else:  # 0xc1: never used
+            return f"byte 0x{b:02x} at {pos - 1} is not msgpack"
+        if top:
+            if not is_map:
+                return "a request is a map"
+            top = False
+        if want_key and not is_str:
+            return "map keys must be strings"
+        if length >= 0:
+            if length > limits.max_length:
+                return (f"a {'map' if is_map else 'array'} of {length} entries "
+                        f"(at most {limits.max_length})")
+            if len(stack) >= limits.max_depth:
+                return f"nested deeper than {limits.max_depth} levels"
+            stack.append([2 * length if is_map else length, is_map, True])
+            continue
+        pos += skip
+        if pos > n:
+            return f"the payload ends inside a value (at byte {n})"
+    if pos != n:
+        return f"{n - pos} bytes after the value"
+    return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -327,6 +469,15 @@ class Command(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     moves: ClassVar[bool] = True
+    #: a safety command: served even on a connection over the limits (the safety lane)
+    safety: ClassVar[bool] = False
+    #: the largest frame (payload bytes) this command's request may take
+    max_bytes: ClassVar[int] = 1024
+
+    def needs_permission(self) -> bool:
+        """Whether this request needs the permission to move the platform (the class's
+        ``moves``, unless a command's arguments decide)."""
+        return type(self).moves
 
 
 class Status(Command):
@@ -348,12 +499,14 @@ class Stop(Command):
     """Stop the running motion and hold (a safety command: never refused for permission)."""
 
     moves: ClassVar[bool] = False
+    safety: ClassVar[bool] = True
 
 
 class Estop(Command):
     """Emergency stop (a safety command: never refused for permission)."""
 
     moves: ClassVar[bool] = False
+    safety: ClassVar[bool] = True
 
 
 class Reset(Command):
@@ -368,12 +521,34 @@ class Move(Command):
     duration_s: MoveSeconds
 
 
+#: the largest scenario TOML a ``run`` request carries (a CSV profile goes by ``upload``)
+MAX_SCENARIO_BYTES = 48 * 1024
+#: the largest piece of a file one ``upload`` request carries
+MAX_UPLOAD_CHUNK_BYTES = 48 * 1024
+
+
 class Run(Command):
     """Run a scenario: a built-in name or the text of a scenario TOML; ``duration_s`` overrides
-    the scenario's."""
+    the scenario's. A scenario whose profile is a CSV file (``profile.csv = "NAME"``) takes it
+    from this connection's ``upload`` of that NAME: the daemon never opens a path a client
+    names (``stewartctl run`` reads the file as its user and uploads it)."""
 
-    scenario: Annotated[str, Field(strict=True, min_length=1)]
+    max_bytes: ClassVar[int] = MAX_SCENARIO_BYTES + 1024
+    scenario: Annotated[str, Field(strict=True, min_length=1, max_length=MAX_SCENARIO_BYTES)]
     duration_s: MoveSeconds | None = None
+
+
+class Upload(Command):
+    """A piece of a file for a later ``run`` on the same connection: ``data`` (bytes) is
+    written at ``offset`` (the pieces come in order) of the upload ``name``; ``final`` closes
+    it. The daemon keeps it (in its own spool file) until the connection closes or a ``run``
+    takes it; ``daemon.max_upload_bytes`` bounds a connection's uploads."""
+
+    max_bytes: ClassVar[int] = MAX_UPLOAD_CHUNK_BYTES + 1024
+    name: Annotated[str, Field(strict=True, min_length=1, max_length=255)]
+    offset: Annotated[int, Field(strict=True, ge=0)]
+    data: Annotated[bytes, Field(strict=True, max_length=MAX_UPLOAD_CHUNK_BYTES)]
+    final: Annotated[bool, Field(strict=True)] = False
 
 
 class Faults(Command):
@@ -403,17 +578,22 @@ class Setpoint(Command):
 
 
 class Stats(Command):
-    """The loop statistics; ``reset`` starts them again (for a measurement window)."""
+    """The loop statistics; ``reset`` starts them again (for a measurement window). Reading is
+    open to every user of the socket; a reset wipes the record of missed deadlines, so it
+    needs the permission to move the platform."""
 
     moves: ClassVar[bool] = False
     reset: Annotated[bool, Field(strict=True)] = False
+
+    def needs_permission(self) -> bool:
+        return self.reset
 
 
 #: Command name -> its argument model.
 COMMANDS: dict[str, type[Command]] = {
     "status": Status, "engage": Engage, "park": Park, "stop": Stop, "estop": Estop,
     "reset": Reset, "move": Move, "run": Run, "faults": Faults, "subscribe": Subscribe,
-    "setpoint": Setpoint, "stats": Stats,
+    "setpoint": Setpoint, "stats": Stats, "upload": Upload,
 }
 
 
@@ -425,7 +605,21 @@ class _Envelope(BaseModel):
 
 
 def _short(value: Any, limit: int = 60) -> str:
-    text = repr(value)
+    """A short description of an untrusted value for an error message: scalars shown (cut to
+    ``limit`` characters), containers by their type and size only, so that nothing a client
+    sends can make formatting recurse or echo more than a field."""
+    if value is None or isinstance(value, (bool, int, float)):
+        text = repr(value) if not isinstance(value, int) or abs(value) < 10**30 else "a huge integer"
+    elif isinstance(value, str):
+        text = repr(value[:limit])
+    elif isinstance(value, (bytes, bytearray)):
+        text = f"{len(value)} bytes"
+    elif isinstance(value, (list, tuple)):
+        return f"a list of {len(value)}"
+    elif isinstance(value, dict):
+        return f"a map of {len(value)}"
+    else:
+        return f"a {type(value).__name__}"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -490,11 +684,14 @@ def error_reply(request_id: int | None, code: str, message: str, field: str | No
 # ---------------------------------------------------------------------------------------------
 # Server
 
-_ACCEPTS_PER_POLL = 4
-_BACKLOG = 16
+_ACCEPTS_PER_POLL = 8
+_BACKLOG = 64
 _LINGER_S = 1.0  # a connection being closed gets this long to take its last replies
+_EXPIRY_EVERY_S = 0.05  # how often the connection timeouts are looked at
 _SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59 if sys.platform.startswith("linux") else None)
 _SUN_PATH_MAX = 107  # sizeof(sockaddr_un.sun_path) - 1 on Linux
+#: what a connection in the safety lane may send: one small stop or estop
+_LANE_LIMITS = Limits(max_frame_bytes=512)
 
 
 @dataclass(frozen=True)
@@ -512,12 +709,15 @@ class Peer:
 class PollStats:
     """What one :meth:`CommandServer.poll` did."""
 
-    accepted: int = 0  #: connections accepted and kept
-    rejected: int = 0  #: connections refused over ``max_clients``
+    accepted: int = 0  #: connections accepted into a regular slot
+    rejected: int = 0  #: connections refused (over the limits, and not a stop or an estop)
+    laned: int = 0  #: connections over the limits taken into the safety lane
     requests: int = 0  #: frames dispatched (replied to, well-formed or not)
     errors: int = 0  #: error replies queued (refusals included)
-    dropped: int = 0  #: connections the server closed (bad frame, output overflow)
+    dropped: int = 0  #: connections the server closed (bad frame, output overflow, timeouts)
     disconnected: int = 0  #: connections the peer closed (or reset)
+    timeouts: int = 0  #: connections closed for idling or for a frame that did not arrive whole
+    internal_errors: int = 0  #: exceptions caught at the request boundary
     bytes_in: int = 0
     bytes_out: int = 0
     elapsed_s: float = 0.0
@@ -528,12 +728,19 @@ class _Client:
     sock: socket.socket
     peer: Peer
     decoder: FrameDecoder
+    lane: bool = False  # over the limits: one stop or estop, within the lane timeout, then closed
     outbuf: bytearray = field(default_factory=bytearray)
     eof: bool = False  # the peer shut down its sending side: dispatch what is buffered, then close
     closing: str = ""  # "dropped" or "disconnected": no more reading or dispatching; close (and
     #                    count it so) once the output is sent
     close_by: float = math.inf  # perf_counter deadline of a closing client
     dead: bool = False
+    last_active: float = 0.0  # perf_counter of the last request dispatched or message sent
+    partial_since: float = math.inf  # when the frame at the head of the buffer began
+    deadline: float = math.inf  # a lane client's last moment
+    deferred: int = 0  # requests whose answers are still to come
+    busy: bool = False  # the daemon keeps it (a subscription): never idle
+    why: str = ""  # a lane client: why it is over the limits
 
 
 def _peer_credentials(sock: socket.socket, client_id: int) -> Peer:
@@ -595,35 +802,63 @@ class CommandServer:
 
     ``handler(cmd, args, peer) -> dict`` runs a validated request and returns its result (a map;
     ``None`` counts as an empty one); it may raise :class:`CommandRefused`. Any other exception
-    becomes an ``internal_error`` reply (and is passed to ``on_internal_error(cmd, exc, peer)``
-    when given, for the daemon's log). See the module docstring for the bounds of a poll and the
-    permission rule; ``allow_own_uid`` and ``allow_root`` exist so that tests can take the
+    becomes an ``internal_error`` reply that says nothing of the exception (it is passed to
+    ``on_internal_error(cmd, exc, peer)`` when given, for the daemon's log).
+    ``on_disconnect(client_id)`` is called when a connection is gone (the daemon drops what it
+    kept for it). See the module docstring for the bounds of a poll, the connection limits and
+    the permission rule; ``allow_own_uid`` and ``allow_root`` exist so that tests can take the
     daemon's own uid and root out of that rule.
     """
 
     def __init__(self, path: str | os.PathLike,
                  handler: Callable[[str, Command, Peer], Mapping | None], *,
                  mode: int = 0o660, group: str | None = None, max_frame_bytes: int = 65536,
-                 max_clients: int = 16, max_requests_per_poll: int = 8,
+                 max_frame_bytes_readonly: int = 4096,
+                 max_clients: int = 16, max_clients_per_uid: int = 8, reserved_clients: int | None = None,
+                 max_lane_clients: int = 32, lane_timeout_s: float = 1.0,
+                 idle_timeout_s: float = 300.0, frame_timeout_s: float = 2.0,
+                 max_requests_per_poll: int = 8,
                  max_outbuf_bytes: int = 1 << 20, permitted_uids: set[int] | None = None,
                  permitted_gids: set[int] | None = None, allow_own_uid: bool = True,
                  allow_root: bool = True, io_chunk_bytes: int = 65536,
-                 on_internal_error: Callable[[str, BaseException, Peer], None] | None = None):
+                 on_internal_error: Callable[[str, BaseException, Peer | None], None] | None = None,
+                 on_disconnect: Callable[[int], None] | None = None):
         self.path = os.fspath(path)
-        for name, value in (("max_frame_bytes", max_frame_bytes), ("max_clients", max_clients),
+        for name, value in (("max_frame_bytes", max_frame_bytes),
+                            ("max_frame_bytes_readonly", max_frame_bytes_readonly),
+                            ("max_clients", max_clients),
+                            ("max_clients_per_uid", max_clients_per_uid),
+                            ("max_lane_clients", max_lane_clients),
                             ("max_requests_per_poll", max_requests_per_poll),
                             ("max_outbuf_bytes", max_outbuf_bytes),
                             ("io_chunk_bytes", io_chunk_bytes)):
             if type(value) is not int or value <= 0:
                 raise ServerSetupError(f"{name} must be a positive integer, got {value!r}")
+        if reserved_clients is None:  # a quarter of the slots, at most 4
+            reserved_clients = min(4, max_clients // 4)
+        if type(reserved_clients) is not int or not 0 <= reserved_clients < max_clients:
+            raise ServerSetupError(f"reserved_clients must be an integer in [0, max_clients), "
+                                   f"got {reserved_clients!r}")
+        for name, value in (("lane_timeout_s", lane_timeout_s), ("idle_timeout_s", idle_timeout_s),
+                            ("frame_timeout_s", frame_timeout_s)):
+            if not (isinstance(value, (int, float)) and value > 0):
+                raise ServerSetupError(f"{name} must be a positive time, got {value!r}")
         if len(os.fsencode(self.path)) > _SUN_PATH_MAX:
             raise ServerSetupError(f"socket path {self.path} is longer than the {_SUN_PATH_MAX} "
                                    "bytes an AF_UNIX address holds")
         gid = self._group_id(group) if group is not None else None
         self._handler = handler
         self._on_internal_error = on_internal_error
+        self._on_disconnect = on_disconnect
         self.max_frame_bytes = max_frame_bytes
+        self.max_frame_bytes_readonly = min(max_frame_bytes_readonly, max_frame_bytes)
         self.max_clients = max_clients
+        self.max_clients_per_uid = max_clients_per_uid
+        self.reserved_clients = reserved_clients
+        self.max_lane_clients = max_lane_clients
+        self.lane_timeout_s = float(lane_timeout_s)
+        self.idle_timeout_s = float(idle_timeout_s)
+        self.frame_timeout_s = float(frame_timeout_s)
         self.max_requests_per_poll = max_requests_per_poll
         self.max_outbuf_bytes = max_outbuf_bytes
         self.io_chunk_bytes = io_chunk_bytes
@@ -631,11 +866,15 @@ class CommandServer:
         self.permitted_gids = frozenset(permitted_gids or ())
         self.allow_own_uid = allow_own_uid
         self.allow_root = allow_root
+        self._limits = Limits(max_frame_bytes=max_frame_bytes)
+        self._limits_readonly = Limits(max_frame_bytes=self.max_frame_bytes_readonly)
         self._own_uid = os.getuid()
         self._clients: dict[int, _Client] = {}
         self._next_client_id = 1
         self._rotation = 0
         self._carry = PollStats()  # what push() did between polls, reported by the next poll
+        self._next_expiry = 0.0
+        self._incidents = 0
         self._closed = False
 
         self._remove_stale(self.path)
@@ -686,11 +925,16 @@ class CommandServer:
                               "(is stewartd already running?)")
         os.unlink(path)
 
+    def set_handler(self, handler: Callable[[str, Command, Peer], Mapping | None]) -> None:
+        """Replace the handler (the daemon takes its socket before it builds the loop, and
+        answers ``starting`` until then)."""
+        self._handler = handler
+
     # -- public --------------------------------------------------------------------------------
 
     @property
     def peers(self) -> list[Peer]:
-        """The connected peers (those being closed included)."""
+        """The connected peers (those being closed and those in the safety lane included)."""
         return [client.peer for client in self._clients.values()]
 
     def is_connected(self, client_id: int) -> bool:
@@ -707,6 +951,13 @@ class CommandServer:
         if peer.uid in self.permitted_uids:
             return True
         return bool(({peer.gid} | peer.groups) & self.permitted_gids)
+
+    def mark_busy(self, client_id: int, busy: bool) -> None:
+        """A connection the daemon serves on its own (a telemetry subscription) is never closed
+        for idling while ``busy``."""
+        client = self._clients.get(client_id)
+        if client is not None:
+            client.busy = busy
 
     def push(self, client_id: int, obj: Mapping) -> bool:
         """Queue an unsolicited message (a map without ``"id"``) for a client; it goes out with
@@ -737,30 +988,40 @@ class CommandServer:
         client = self._clients.get(deferred.client_id)
         if client is None or client.closing or deferred.request_id is None:
             return False
+        client.deferred = max(0, client.deferred - 1)
+        client.last_active = time.perf_counter()
         self._enqueue(client, encode_frame(reply), self._carry)
         return not client.dead
 
     def poll(self, budget_s: float) -> PollStats:
         """Accept, read, dispatch and write, never blocking, and dispatch nothing once
-        ``budget_s`` has passed since the call. Returns what it did."""
+        ``budget_s`` has passed since the call. Returns what it did. Nothing a client sends
+        makes it raise (a failure inside is logged through ``on_internal_error``)."""
         if self._closed:
             raise ServerClosedError("the command server is closed")
         start = time.perf_counter()
         deadline = start + budget_s
         stats, self._carry = self._carry, PollStats()
-        events = self._selector.select(0)
-        readable = []
-        for key, _mask in events:
-            if key.data is None:
-                readable.extend(self._accept(stats))  # a new client may have sent already
-            else:
-                readable.append(key.data)
-        for client in readable:
-            if not client.dead:
-                self._read(client, stats)
-        self._dispatch(deadline, stats)
-        for client in list(self._clients.values()):
-            self._write(client, stats)
+        try:
+            events = self._selector.select(0)
+            readable = []
+            for key, _mask in events:
+                if key.data is None:
+                    readable.extend(self._accept(stats, start))  # a new client may have sent already
+                else:
+                    readable.append(key.data)
+            for client in readable:
+                if not client.dead:
+                    self._read(client, stats, start)
+            self._dispatch(deadline, stats)
+            if start >= self._next_expiry:
+                self._next_expiry = start + _EXPIRY_EVERY_S
+                self._expire(start, stats)
+            for client in list(self._clients.values()):
+                self._write(client, stats)
+        except Exception as exc:  # a bug of ours: logged, and serving goes on next poll
+            stats.internal_errors += 1
+            self._report(None, exc, None)
         stats.elapsed_s = time.perf_counter() - start
         return stats
 
@@ -789,7 +1050,20 @@ class CommandServer:
 
     # -- phases --------------------------------------------------------------------------------
 
-    def _accept(self, stats: PollStats) -> list[_Client]:
+    def _admission(self, peer: Peer) -> str | None:
+        """None when ``peer`` gets a regular slot, else why not (it goes to the safety lane)."""
+        regular = [c for c in self._clients.values() if not c.lane and not c.dead]
+        permitted = self.is_permitted(peer)
+        room = self.max_clients if permitted else self.max_clients - self.reserved_clients
+        if len(regular) >= room:
+            return (f"stewartd serves at most {self.max_clients} connections"
+                    + ("" if permitted else f" ({self.reserved_clients} of them kept for users "
+                       "permitted to move the platform)"))
+        if sum(1 for c in regular if c.peer.uid == peer.uid) >= self.max_clients_per_uid:
+            return f"uid {peer.uid} already has {self.max_clients_per_uid} connections"
+        return None
+
+    def _accept(self, stats: PollStats, now: float) -> list[_Client]:
         accepted: list[_Client] = []
         for _ in range(_ACCEPTS_PER_POLL):
             try:
@@ -799,32 +1073,37 @@ class CommandServer:
             except OSError:  # ECONNABORTED, EMFILE...: nothing to do for it this poll
                 break
             sock.setblocking(False)
-            if len(self._clients) >= self.max_clients:
-                frame = encode_frame(error_reply(
-                    None, "too_many_clients",
-                    f"stewartd serves at most {self.max_clients} connections; try again later"))
-                try:
-                    stats.bytes_out += sock.send(frame, socket.MSG_NOSIGNAL)
-                except OSError:
-                    pass
-                sock.close()
-                stats.rejected += 1
-                stats.errors += 1
-                continue
             client_id = self._next_client_id
             self._next_client_id += 1
-            client = _Client(sock, _peer_credentials(sock, client_id),
-                             FrameDecoder(self.max_frame_bytes))
+            peer = _peer_credentials(sock, client_id)
+            why = self._admission(peer)
+            if why is None:
+                limits = self._limits if self.is_permitted(peer) else self._limits_readonly
+                client = _Client(sock, peer, FrameDecoder(limits.max_frame_bytes, limits),
+                                 last_active=now)
+                stats.accepted += 1
+            else:
+                # Over the limits: this connection may still stop or estop, once, at once
+                # (its frame usually comes with the connect). The lane holds a bounded number;
+                # the oldest makes room for a new one.
+                lane = [c for c in self._clients.values() if c.lane and not c.closing]
+                if len(lane) >= self.max_lane_clients:
+                    oldest = min(lane, key=lambda c: c.deadline)
+                    self._refuse_lane(oldest, "too_many_clients", oldest.why, stats)
+                client = _Client(sock, peer, FrameDecoder(_LANE_LIMITS.max_frame_bytes, _LANE_LIMITS),
+                                 lane=True, last_active=now, deadline=now + self.lane_timeout_s)
+                client.why = why
+                stats.laned += 1
             self._clients[client_id] = client
             self._selector.register(sock, selectors.EVENT_READ, client)
-            stats.accepted += 1
             accepted.append(client)
         return accepted
 
-    def _read(self, client: _Client, stats: PollStats) -> None:
+    def _read(self, client: _Client, stats: PollStats, now: float) -> None:
         # Hold back a client that has a full frame's worth of undispatched bytes: the rest waits
         # in the kernel, and the client's own send blocks.
-        if client.eof or client.closing or client.decoder.buffered >= self.max_frame_bytes + 4:
+        decoder = client.decoder
+        if client.eof or client.closing or decoder.buffered >= decoder.max_frame_bytes + 4:
             return
         try:
             data = client.sock.recv(self.io_chunk_bytes)
@@ -837,14 +1116,20 @@ class CommandServer:
             client.eof = True
             return
         stats.bytes_in += len(data)
-        client.decoder.append(data)
+        if not decoder.buffered:
+            client.partial_since = now
+        decoder.append(data)
 
     def _dispatch(self, deadline: float, stats: PollStats) -> None:
         clients = list(self._clients.values())
         if not clients:
             return
+        # the safety lane first, and outside the request budget: stop and estop are cheap
+        for client in clients:
+            if client.lane and not client.dead and not client.closing:
+                self._serve(client, stats)
         self._rotation = (self._rotation + 1) % len(clients)
-        ready = clients[self._rotation:] + clients[:self._rotation]
+        ready = [c for c in clients[self._rotation:] + clients[:self._rotation] if not c.lane]
         while ready:
             still_ready = []
             for client in ready:
@@ -852,22 +1137,70 @@ class CommandServer:
                     return
                 if client.dead or client.closing:
                     continue
-                try:
-                    obj = client.decoder.next_frame()
-                except FrameTooLarge as err:
-                    self._refuse_stream(client, "frame_too_large", str(err), stats)
-                    continue
-                except BadFrame as err:
-                    self._refuse_stream(client, "bad_frame", str(err), stats)
-                    continue
-                if obj is None:
-                    if client.eof:  # all it sent is answered (a partial frame is discarded)
-                        self._start_closing(client, "disconnected")
-                    continue
-                stats.requests += 1
-                self._enqueue(client, self._answer(client, obj, stats), stats)
-                still_ready.append(client)
+                if self._serve(client, stats):
+                    still_ready.append(client)
             ready = still_ready
+
+    def _serve(self, client: _Client, stats: PollStats) -> bool:
+        """Decode and answer the client's next frame; whether it had one. The request boundary:
+        nothing raised here reaches the poll."""
+        try:
+            try:
+                obj = client.decoder.next_frame()
+            except FrameTooLarge as err:
+                self._refuse_stream(client, "frame_too_large", str(err), stats)
+                return False
+            except BadFrame as err:
+                self._refuse_stream(client, "bad_frame", str(err), stats)
+                return False
+            if obj is None:
+                if client.eof:  # all it sent is answered (a partial frame is discarded)
+                    self._start_closing(client, "disconnected")
+                return False
+            now = time.perf_counter()
+            client.last_active = now
+            client.partial_since = now if client.decoder.buffered else math.inf
+            stats.requests += 1
+            if client.lane:
+                self._enqueue(client, self._answer_lane(client, obj, stats), stats)
+                self._start_closing(client, "dropped")
+                return False
+            self._enqueue(client, self._answer(client, obj, stats), stats)
+            return True
+        except Exception as exc:  # noqa: BLE001 (the last resort: the loop must not die of a request)
+            stats.internal_errors += 1
+            stats.errors += 1
+            incident = self._report(None, exc, client.peer)
+            if not client.dead:
+                self._enqueue(client, encode_frame(error_reply(
+                    None, "internal_error", f"stewartd could not handle this connection's "
+                    f"request (incident {incident}; the daemon's log has the details)")), stats)
+                self._start_closing(client, "dropped")
+            return False
+
+    def _answer_lane(self, client: _Client, obj: dict, stats: PollStats) -> bytes:
+        """A connection over the limits: a stop or an estop is served, anything else refused."""
+        cmd = obj.get("cmd")
+        model = COMMANDS.get(cmd) if isinstance(cmd, str) else None
+        if model is not None and model.safety:
+            return self._answer(client, obj, stats)
+        stats.rejected += 1
+        stats.errors += 1
+        rid = obj.get("id")
+        return encode_frame(error_reply(
+            rid if type(rid) is int and rid >= 0 else None, "too_many_clients",
+            f"{client.why}; try again later (over the limits a connection may still send one "
+            "stop or estop)"))
+
+    def _report(self, cmd: str | None, exc: BaseException, peer: Peer | None) -> int:
+        """Pass an exception to ``on_internal_error``; returns an incident number for the reply."""
+        self._incidents += 1
+        if self._on_internal_error is not None:
+            try:
+                self._on_internal_error(cmd or "-", exc, peer)
+            except Exception:  # noqa: BLE001 (a broken logger must not take the server down)
+                pass
+        return self._incidents
 
     def _answer(self, client: _Client, obj: dict, stats: PollStats) -> bytes:
         """The encoded reply to one decoded request; never raises for the client's sake."""
@@ -876,18 +1209,26 @@ class CommandServer:
         except RequestError as err:
             stats.errors += 1
             return encode_frame(error_reply(err.request_id, err.code, err.message, err.field))
-        peer = client.peer
-        if type(args).moves and not self.is_permitted(peer):
+        model = type(args)
+        if client.decoder.last_length > model.max_bytes:
             stats.errors += 1
-            open_to_all = ", ".join(name for name, model in COMMANDS.items() if not model.moves)
+            return encode_frame(error_reply(
+                request_id, "bad_request", f"a {cmd} request is at most {model.max_bytes} bytes; "
+                f"this one is {client.decoder.last_length}"))
+        peer = client.peer
+        if args.needs_permission() and not self.is_permitted(peer):
+            stats.errors += 1
+            open_to_all = ", ".join(name for name, m in COMMANDS.items() if not m.moves)
+            what = "stats --reset wipes the loop's record" if cmd == "stats" else f"{cmd} moves the platform"
             return encode_frame(error_reply(
                 request_id, "permission_denied",
-                f"{cmd} moves the platform, and uid {peer.uid} (gid {peer.gid}) is not permitted "
+                f"{what}, and uid {peer.uid} (gid {peer.gid}) is not permitted "
                 f"to move it ({open_to_all} are open to every user of the socket)"))
         try:
             result = self._handler(cmd, args, peer)
             if isinstance(result, Deferred):  # answered later by complete() or fail()
                 result.client_id, result.request_id, result.cmd = peer.client_id, request_id, cmd
+                client.deferred += 1
                 return b""
             if result is None:
                 result = {}
@@ -902,16 +1243,41 @@ class CommandServer:
             stats.errors += 1
             return encode_frame(error_reply(request_id, str(err.code), str(err.message),
                                             err.field))
-        except Exception as exc:  # the loop must not die of a request
+        except Exception as exc:  # noqa: BLE001 (the loop must not die of a request)
             stats.errors += 1
-            if self._on_internal_error is not None:
-                try:
-                    self._on_internal_error(cmd, exc, peer)
-                except Exception:
-                    pass
+            stats.internal_errors += 1
+            incident = self._report(cmd, exc, peer)
             return encode_frame(error_reply(
                 request_id, "internal_error",
-                f"stewartd failed on {cmd}: {type(exc).__name__}: {_short(str(exc), 200)}"))
+                f"stewartd failed on {cmd} (incident {incident}; the daemon's log has the "
+                "details); nothing was changed by this request"))
+
+    def _expire(self, now: float, stats: PollStats) -> None:
+        """Close connections that idle, dribble a frame, or wait in the lane too long."""
+        for client in list(self._clients.values()):
+            if client.dead or client.closing:
+                continue
+            if client.lane:
+                if now >= client.deadline:
+                    self._refuse_lane(client, "too_many_clients", client.why, stats)
+                continue
+            if now - client.partial_since > self.frame_timeout_s:
+                stats.timeouts += 1
+                self._refuse_stream(client, "slow_client", f"a frame must arrive whole within "
+                                    f"{self.frame_timeout_s:g} s", stats)
+            elif (not client.busy and not client.deferred and not client.outbuf
+                  and now - client.last_active > self.idle_timeout_s):
+                stats.timeouts += 1
+                self._refuse_stream(client, "idle_timeout", f"no request for "
+                                    f"{self.idle_timeout_s:g} s: connection closed", stats)
+
+    def _refuse_lane(self, client: _Client, code: str, why: str, stats: PollStats) -> None:
+        stats.rejected += 1
+        stats.errors += 1
+        self._enqueue(client, encode_frame(error_reply(
+            None, code, f"{why}; try again later (over the limits a connection may still send "
+            "one stop or estop, at once)")), stats)
+        self._start_closing(client, "dropped")
 
     def _write(self, client: _Client, stats: PollStats) -> None:
         if client.outbuf and not client.dead:
@@ -926,8 +1292,8 @@ class CommandServer:
     # -- helpers -------------------------------------------------------------------------------
 
     def _refuse_stream(self, client: _Client, code: str, message: str, stats: PollStats) -> None:
-        """A frame that cannot be decoded: say so, then close the connection (its stream is out
-        of step)."""
+        """A frame that cannot be decoded (or a connection timed out): say so, then close the
+        connection (its stream is out of step)."""
         stats.requests += 1
         stats.errors += 1
         self._enqueue(client, encode_frame(error_reply(None, code, message)), stats)
@@ -974,6 +1340,11 @@ class CommandServer:
             pass
         client.sock.close()
         client.outbuf = bytearray()
+        if self._on_disconnect is not None and not client.lane:
+            try:
+                self._on_disconnect(client.peer.client_id)
+            except Exception as exc:  # noqa: BLE001
+                self._report("disconnect", exc, client.peer)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -182,15 +182,20 @@ class Scenario(_Model):
         return tuple(Fault(f.kind, f.at_s, f.leg, f.offset_v, f.duration_s, f.rms_v)
                      for f in self.faults)
 
-    def build_profile(self, ramp_s: float, duration_s: float | None = None):
+    def build_profile(self, ramp_s: float, duration_s: float | None = None,
+                      files: dict[str, str] | None = None):
         """The pose profile: sines (or the CSV) for the duration, ramped in over its first
-        ``ramp_s`` and out over ``ramp_s`` after it."""
+        ``ramp_s`` and out over ``ramp_s`` after it. ``files`` maps ``profile.csv`` to the file
+        to read instead (the daemon's copy of a client's upload); without it a relative path is
+        taken from the scenario file's folder (``stewartctl sim``, as the user who runs it)."""
         from stewartd import trajectory as tr
 
         total = (self.duration_s if duration_s is None else duration_s) + ramp_s
         if self.profile.csv is not None:
             path = Path(self.profile.csv)
-            if not path.is_absolute() and self.source:
+            if files is not None:
+                path = Path(files[self.profile.csv])
+            elif not path.is_absolute() and self.source:
                 path = Path(self.source).parent / path
             base = tr.CsvProfile.from_file(path)
             return tr.Ramped(base, ramp_s) if base.duration_s >= 2 * ramp_s else base
@@ -221,6 +226,39 @@ def parse_scenario(data: dict, source: str, name: str = "") -> Scenario:
     return sc.model_copy(update={"name": name or Path(source).stem, "source": source})
 
 
+#: the largest scenario TOML accepted from a request (and read from a file)
+MAX_SCENARIO_BYTES = 48 * 1024
+
+
+def parse_scenario_text(text: str, source: str, name: str = "") -> Scenario:
+    """A scenario from TOML text: refused (ScenarioError naming ``source``) when it is too
+    large, not TOML, nested too deeply for the parser, or not a valid scenario."""
+    size = len(text.encode("utf-8", "surrogatepass"))
+    if size > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{source}: the scenario is {size} bytes, above the limit of "
+                            f"{MAX_SCENARIO_BYTES} (a long profile goes in a CSV file)")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{source}: not valid TOML: {err}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: not a scenario: its TOML nests too deeply") from None
+    try:
+        return parse_scenario(data, source, name)
+    except RecursionError:
+        raise ScenarioError(f"{source}: not a scenario: its values nest too deeply") from None
+
+
+def scenario_from_request(text: str) -> Scenario:
+    """A ``run`` request's scenario: a built-in name, or the text of a scenario TOML."""
+    if text in BUILT_IN:
+        return load_scenario(text)
+    if "\n" not in text and "=" not in text:
+        raise ScenarioError(f"scenario {text[:60]!r} is neither a built-in name "
+                            f"({', '.join(BUILT_IN)}) nor the text of a scenario TOML")
+    return parse_scenario_text(text, "<run request>", "request")
+
+
 def load_scenario(name_or_path: str) -> Scenario:
     """A built-in scenario by name, or a scenario TOML file."""
     if name_or_path in BUILT_IN:
@@ -232,12 +270,15 @@ def load_scenario(name_or_path: str) -> Scenario:
         raise ScenarioError(f"{name_or_path}: no such scenario file, and not a built-in "
                             f"scenario ({', '.join(BUILT_IN)})")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+        raw = path.read_bytes()
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read: {err.strerror or err}") from None
-    return parse_scenario(data, str(path), path.stem)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path}: not UTF-8 text: byte 0x{raw[err.start]:02x} at offset "
+                            f"{err.start}") from None
+    return parse_scenario_text(text, str(path), path.stem)
 
 
 def check_rig(scenario: Scenario, rig) -> None:

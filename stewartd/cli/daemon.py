@@ -8,6 +8,7 @@ control loop against the HAL backend and serves ``stewartctl`` on the Unix socke
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -19,10 +20,13 @@ DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
 def _configure_logging() -> None:
     import structlog
 
-    renderer = (structlog.dev.ConsoleRenderer() if sys.stderr.isatty()
-                else structlog.processors.JSONRenderer())
+    tty = sys.stderr.isatty()
+    renderer = structlog.dev.ConsoleRenderer() if tty else structlog.processors.JSONRenderer()
+    # tracebacks (an internal error's) rendered into the event, never to the client
+    tracebacks = [] if tty else [structlog.processors.format_exc_info]
     structlog.configure(processors=[structlog.processors.add_log_level,
-                                    structlog.processors.TimeStamper(fmt="iso"), renderer],
+                                    structlog.processors.TimeStamper(fmt="iso"), *tracebacks,
+                                    renderer],
                         logger_factory=structlog.PrintLoggerFactory(file=sys.stderr))
 
 
@@ -106,10 +110,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="validate the configuration, print the rig summary and exit")
     args = parser.parse_args(argv)
 
-    from stewartd.config import load_rig
+    from stewartd.config import load_rig, permitted_ids, read_rig_text
 
     try:
         rig = load_rig(args.config)
+        permitted_ids(rig, args.config)  # an unknown user or group stops the start here, named
     except ConfigError as err:
         print(str(err), file=sys.stderr)
         return 1
@@ -122,22 +127,69 @@ def main(argv: list[str] | None = None) -> int:
         print("stewartd: --clock lockstep drives the simulated rig only (--backend sil)", file=sys.stderr)
         return 2
     _configure_logging()
-    from stewartd.daemon import Daemon
+    import structlog
 
+    from stewartd.daemon import Daemon, open_server
+
+    # Start-up order: the single-instance lock and the socket first, and only then the board:
+    # a second daemon must fail before it touches the hardware of the first.
+    server = lock = None
     try:
+        lock = take_lock(args.socket)
+        server = open_server(rig, args.socket)
+        removed = remove_stale_files()
+        if removed:
+            structlog.get_logger("stewartd").info("stale_files_removed", files=removed)
         faults = [parse_sil_fault(f) for f in args.sil_fault]
         loop = build(rig, args.backend, args.seed, faults)
-        config_text = Path(args.config).read_text(encoding="utf-8")
+        config_text = read_rig_text(args.config)
         if args.clock == "realtime":
             # plans (tens to hundreds of ms each) are made in a child process, off the loop
             from stewartd.planner import ProcessPlanner
 
             loop.planner = ProcessPlanner(config_text, args.config)
-        daemon = Daemon(rig, loop, args.socket, clock=args.clock, config_text=config_text)
-    except (OSError, ValueError) as err:
+        daemon = Daemon(rig, loop, server, clock=args.clock, config_text=config_text)
+    except (OSError, ValueError, ConfigError) as err:
+        if server is not None:
+            server.close()
+        if lock is not None:
+            os.close(lock)
         print(f"stewartd: cannot start: {err}", file=sys.stderr)
         return 1
     return daemon.run()
+
+
+def take_lock(socket_path: str) -> int:
+    """The single-instance lock: ``flock`` on ``SOCKET.lock`` beside the socket, held for the
+    life of the process (the kernel drops it when the process dies, however it dies); the file
+    holds the owner's pid. Raises ``SocketInUse`` naming the owner when another daemon has it."""
+    import fcntl
+
+    from stewartd.protocol import SocketInUse
+
+    path = f"{socket_path}.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        try:
+            owner = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+        finally:
+            os.close(fd)
+        raise SocketInUse(f"another stewartd (pid {owner}) holds {path}; is it already running?") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def remove_stale_files() -> list[str]:
+    """Files a dead daemon left in shared memory (plans, run records, uploads: SIGKILL leaves
+    them): removed at start."""
+    try:
+        from stewartd.shm import remove_stale
+    except ImportError:  # pragma: no cover
+        return []
+    return remove_stale()
 
 
 if __name__ == "__main__":

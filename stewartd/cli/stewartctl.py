@@ -17,11 +17,20 @@ from stewartd.errors import ConfigError
 
 
 def _config_check(args: argparse.Namespace) -> int:
-    from stewartd.config import load_rig
+    """Validate a rig file and print its summary. Unless ``--no-system``, the users and groups
+    of ``[daemon]`` must also exist on this machine (the daemon's start would fail otherwise);
+    they are reported as problems with their key path, like the file's own."""
+    from pathlib import Path
+
+    from stewartd.config import load_rig, system_problems
     from stewartd.summary import format_summary, rig_summary
 
     try:
         rig = load_rig(args.file)
+        if not getattr(args, "no_system", False):
+            problems = system_problems(rig)
+            if problems:
+                raise ConfigError(str(Path(args.file)), problems)  # as load_rig names it
     except ConfigError as err:
         if args.json:
             print(json.dumps({"ok": False, "file": err.path,
@@ -257,16 +266,65 @@ def _move(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(args: argparse.Namespace) -> int:
+def _read_run_files(name: str) -> tuple[str, dict[str, bytes]]:
+    """The scenario text to send (a built-in name as it is) and the files it names, read here
+    as the user who runs stewartctl: the daemon opens no path a client gives it. Raises
+    ``ValueError`` naming the file."""
+    import tomllib
     from pathlib import Path
 
+    from stewartd.scenario import BUILT_IN, MAX_SCENARIO_BYTES
+
+    path = Path(name)
+    if name in BUILT_IN or not path.exists():
+        return name, {}
+    if not path.is_file():
+        raise ValueError(f"{name}: not a regular file")
+    if path.stat().st_size > MAX_SCENARIO_BYTES:
+        raise ValueError(f"{name}: {path.stat().st_size} bytes, above the {MAX_SCENARIO_BYTES}-byte "
+                         "limit of a scenario (a long profile goes in a CSV file)")
     try:
-        text = Path(args.profile).read_text(encoding="utf-8") if Path(args.profile).is_file() else args.profile
-    except (OSError, UnicodeDecodeError) as err:
-        print(f"stewartctl: run: cannot read {args.profile}: {err}", file=sys.stderr)
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+    except UnicodeDecodeError:
+        raise ValueError(f"{name}: not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{name}: not valid TOML: {err}") from None
+    except RecursionError:
+        raise ValueError(f"{name}: its TOML nests too deeply") from None
+    except OSError as err:
+        raise ValueError(f"{name}: cannot read: {err.strerror or err}") from None
+    csv = data.get("profile", {}).get("csv") if isinstance(data.get("profile"), dict) else None
+    files: dict[str, bytes] = {}
+    if isinstance(csv, str):
+        csv_path = Path(csv) if Path(csv).is_absolute() else path.parent / csv
+        try:
+            files[csv] = csv_path.read_bytes()
+        except OSError as err:
+            raise ValueError(f"{name}: profile.csv: cannot read {csv_path}: "
+                             f"{err.strerror or err}") from None
+    return text, files
+
+
+def _run(args: argparse.Namespace) -> int:
+    from stewartd.protocol import MAX_UPLOAD_CHUNK_BYTES, Connection
+
+    try:
+        text, files = _read_run_files(args.profile)
+    except ValueError as err:
+        print(f"stewartctl: run: {err}", file=sys.stderr)
         return 1
-    r = _daemon(args, "run", {"scenario": text, "duration_s": args.duration})
-    if r is None:
+    try:
+        with Connection(args.socket, args.timeout) as conn:
+            for name, data in files.items():  # in pieces, on the connection that runs them
+                for offset in range(0, max(len(data), 1), MAX_UPLOAD_CHUNK_BYTES):
+                    piece = data[offset:offset + MAX_UPLOAD_CHUNK_BYTES]
+                    conn.request("upload", {"name": name, "offset": offset, "data": piece,
+                                            "final": offset + len(piece) >= len(data)})
+            r = conn.request("run", {"scenario": text, "duration_s": args.duration},
+                             timeout_s=max(args.timeout, 60.0))
+    except (OSError, RuntimeError) as err:  # every Daemon* error is one of them
+        _report(args, "run", err)
         return 1
     total = r["duration_s"]
     import time
@@ -603,9 +661,16 @@ def build_parser() -> argparse.ArgumentParser:
     faults.set_defaults(func=_faults)
     config = sub.add_parser("config", help="rig configuration files")
     config_sub = config.add_subparsers(dest="config_command", required=True, metavar="ACTION")
-    check = config_sub.add_parser("check", help="validate a rig file and print its summary")
+    check = config_sub.add_parser(
+        "check", help="validate a rig file and print its summary",
+        description="Validate a rig file and print its summary. The users and groups of [daemon] "
+        "(permitted_users, permitted_groups, socket_group) must also exist on this system, as "
+        "the daemon needs them at start; --no-system skips that (a file checked on another "
+        "machine, CI).")
     check.add_argument("file", help="rig configuration (TOML)")
     check.add_argument("--json", action="store_true", help="machine-readable output")
+    check.add_argument("--no-system", action="store_true",
+                       help="do not look up [daemon] users and groups on this system")
     check.set_defaults(func=_config_check)
 
     design = sub.add_parser("design", help="controller bounds and the paper's assumptions")

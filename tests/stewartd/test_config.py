@@ -18,7 +18,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stewartd.config import ParametricGeometry, RigConfig, load_rig, parse_rig
+from stewartd.config import (MAX_ID, MAX_RIG_FILE_BYTES, ParametricGeometry, RigConfig,
+                             load_rig, parse_rig, permitted_ids, system_problems)
 from stewartd.errors import ConfigError
 from stewartd.kinematics import inverse
 
@@ -285,7 +286,7 @@ def test_toml_syntax_error_names_file_and_line(tmp_path):
     err = load_error(path)
     assert err.path == str(path)
     assert str(path) in str(err)
-    assert "line" in str(err)
+    assert "line" in str(err) and "column" in str(err)
 
 
 def test_missing_file_names_path(tmp_path):
@@ -294,6 +295,196 @@ def test_missing_file_names_path(tmp_path):
     assert err.path == str(path)
     assert str(path) in str(err)
     assert err.problems and err.problems[0][0] == ""  # a file-level problem, no key path
+
+
+# ---------------------------------------------------------------------------------------------
+# 2b. Files that cannot be rig files: one file-level problem saying where, never a traceback
+
+
+def _only_file_problem(err: ConfigError, path: Path) -> str:
+    assert err.path == str(path)
+    assert len(err.problems) == 1 and err.problems[0][0] == "", err.problems
+    assert "\n" not in str(err) and str(err).startswith(f"{path}: ")
+    return err.problems[0][1]
+
+
+def test_not_utf8_names_byte_line_column_and_offset(tmp_path):
+    # a Latin-1 e-acute in the description, as an editor set to Latin-1 saves it
+    text = MOTION_BED.read_text(encoding="utf-8")
+    lines = text.split("\n")
+    row = next(i for i, line in enumerate(lines) if line.startswith("description = "))
+    lines[row] = lines[row].replace("description = \"", "description = \"caf\u00e9 ", 1)
+    data = "\n".join(lines).encode("latin-1")
+    path = tmp_path / "bad.toml"
+    path.write_bytes(data)
+    offset = data.index(b"\xe9")
+    column = len("description = \"caf") + 1
+    reason = _only_file_problem(load_error(path), path)
+    assert reason == (f"not UTF-8 text: byte 0xe9 at line {row + 1}, column {column} "
+                      f"(offset {offset})")
+
+
+def test_not_utf8_column_counts_characters(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(b'a = 1\nb = "\xc3\xa9\xc3\xa9" # \xff')  # two e-acute in UTF-8, then 0xff
+    reason = _only_file_problem(load_error(path), path)
+    # line 2 is `b = "éé" # ` (11 characters, 13 bytes) before the bad byte
+    assert reason == "not UTF-8 text: byte 0xff at line 2, column 12 (offset 19)"
+
+
+def test_utf16_file_is_not_utf8(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(MOTION_BED.read_text(encoding="utf-8").encode("utf-16"))  # BOM ff fe first
+    assert _only_file_problem(load_error(path), path) == (
+        "not UTF-8 text: byte 0xff at line 1, column 1 (offset 0)")
+
+
+def test_byte_order_mark_is_named(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + MOTION_BED.read_bytes())
+    assert "byte-order mark" in _only_file_problem(load_error(path), path)
+
+
+def test_not_toml_names_line_and_column(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("a = 1\nthis is not toml\n", encoding="utf-8")
+    reason = _only_file_problem(load_error(path), path)
+    assert reason.startswith("not valid TOML: ") and "line 2, column" in reason
+
+
+@pytest.mark.parametrize("text", ["a = " + "[" * 5000 + "]" * 5000,
+                                  "a = " + "{b = " * 5000 + "1" + "}" * 5000],
+                         ids=["arrays", "inline-tables"])
+def test_deep_nesting_is_one_problem(tmp_path, text):
+    path = tmp_path / "deep.toml"
+    path.write_text(text, encoding="utf-8")
+    assert "nests too deeply" in _only_file_problem(load_error(path), path)
+
+
+def test_deeply_nested_value_from_a_dict_is_reported_not_a_recursion_error():
+    data = motion_bed_data()
+    value = 1.0
+    for _ in range(5000):
+        value = [value]
+    data["payload"]["mass_kg"] = value
+    with pytest.raises(ConfigError) as info:
+        parse_rig(data, "<deep>")
+    assert [k for k, _ in info.value.problems] == ["payload.mass_kg"]
+    assert len(str(info.value)) < 300  # the value is shown shortened
+
+
+def test_deep_override_value_is_a_problem():
+    with pytest.raises(ConfigError) as info:
+        load_rig(MOTION_BED, ["payload.mass_kg=" + "[" * 5000 + "]" * 5000])
+    assert info.value.problems[0][0] == "payload.mass_kg"
+    assert "nests too deeply" in info.value.problems[0][1]
+
+
+def test_oversized_file_refused_by_its_size_before_reading(tmp_path):
+    path = tmp_path / "huge.toml"
+    with open(path, "wb") as fh:
+        fh.truncate(8 << 30)  # sparse: 8 GiB that reading whole would take a while and the memory
+    # the message states the size, which only the check before reading knows (the bounded read
+    # after it says "more than")
+    assert _only_file_problem(load_error(path), path) == (
+        f"the file is 8 GiB ({8 << 30} bytes), above the 1 MiB ({MAX_RIG_FILE_BYTES} bytes) "
+        f"limit of a rig file")
+
+
+def test_file_just_over_the_limit_refused_and_at_the_limit_read(tmp_path):
+    text = MOTION_BED.read_text(encoding="utf-8")
+    path = tmp_path / "padded.toml"
+    padding = MAX_RIG_FILE_BYTES - len(text.encode("utf-8"))
+    path.write_text(text + "#" * padding, encoding="utf-8")
+    assert path.stat().st_size == MAX_RIG_FILE_BYTES
+    assert load_rig(path).rig.name == "motion-bed"
+    path.write_text(text + "#" * (padding + 1), encoding="utf-8")
+    assert "above the 1 MiB" in _only_file_problem(load_error(path), path)
+
+
+@pytest.mark.skipif(not Path("/dev/zero").exists(), reason="needs /dev/zero")
+def test_endless_file_without_a_size_is_read_with_a_bound():
+    path = Path("/dev/zero")  # st_size 0, never ends
+    assert "more than 1 MiB" in _only_file_problem(load_error(path), path)
+
+
+def test_directory_is_one_problem(tmp_path):
+    assert "cannot read the file" in _only_file_problem(load_error(tmp_path), tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------
+# 2c. [daemon] users and groups on this system: not part of loading, checked on demand
+
+NO_USER = "no-such-user-stewartd-test"
+NO_GROUP = "no-such-group-stewartd-test"
+
+
+def _rig_with_daemon(**daemon) -> RigConfig:
+    data = motion_bed_data()
+    data["daemon"].update(daemon)
+    return parse_rig(data, "<daemon>")
+
+
+def test_unknown_user_and_group_load_but_are_system_problems():
+    rig = _rig_with_daemon(permitted_users=["root", NO_USER], permitted_groups=[NO_GROUP, "root"],
+                           socket_group=NO_GROUP)
+    assert system_problems(rig) == [
+        ("daemon.permitted_users[1]", f"no user {NO_USER!r} on this system"),
+        ("daemon.permitted_groups[0]", f"no group {NO_GROUP!r} on this system"),
+        ("daemon.socket_group", f"no group {NO_GROUP!r} on this system"),
+    ]
+
+
+def test_permitted_ids_raises_every_problem_naming_the_source():
+    rig = _rig_with_daemon(permitted_users=[NO_USER], permitted_groups=[NO_GROUP])
+    with pytest.raises(ConfigError) as info:
+        permitted_ids(rig, "rig.toml")
+    assert info.value.path == "rig.toml"
+    assert [k for k, _ in info.value.problems] == ["daemon.permitted_users[0]",
+                                                   "daemon.permitted_groups[0]"]
+    assert (f"rig.toml: daemon.permitted_users[0]: no user {NO_USER!r} on this system"
+            in str(info.value))
+
+
+def test_unknown_socket_group_alone_stops_permitted_ids():
+    with pytest.raises(ConfigError) as info:
+        permitted_ids(_rig_with_daemon(socket_group=NO_GROUP))
+    assert [k for k, _ in info.value.problems] == ["daemon.socket_group"]
+
+
+def test_root_user_and_group_resolve():
+    rig = _rig_with_daemon(permitted_users=["root"], permitted_groups=["root"], socket_group="root")
+    assert system_problems(rig) == []
+    assert permitted_ids(rig) == (frozenset({0}), frozenset({0}))
+
+
+def test_numeric_ids_are_taken_as_ids_without_an_entry():
+    # 4000000000: a valid id that no system gives an entry
+    rig = _rig_with_daemon(permitted_users=["0", "4000000000", str(MAX_ID)],
+                           permitted_groups=["4000000000"], socket_group="4000000001")
+    assert system_problems(rig) == []
+    assert permitted_ids(rig) == (frozenset({0, 4000000000, MAX_ID}), frozenset({4000000000}))
+
+
+@pytest.mark.parametrize("name", [str(MAX_ID + 1), "1" * 30])
+def test_numeric_id_out_of_range(name):
+    rig = _rig_with_daemon(permitted_users=[name])
+    assert system_problems(rig) == [("daemon.permitted_users[0]",
+                                     f"user id {name} is out of range (at most {MAX_ID})")]
+
+
+@pytest.mark.parametrize("name", ["-1", "\u0661\u0662", "12a", "a\u0000b"],
+                         ids=["negative", "non-ascii-digits", "mixed", "nul"])
+def test_names_that_are_not_numbers_or_users(name):
+    rig = _rig_with_daemon(permitted_users=[name])
+    assert system_problems(rig) == [("daemon.permitted_users[0]",
+                                     f"no user {name!r} on this system")]
+
+
+def test_shipped_configs_have_no_system_problems():
+    for path in (MOTION_BED, PROTOTYPE):
+        assert system_problems(load_rig(path)) == []
+        assert permitted_ids(load_rig(path)) == (frozenset(), frozenset())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -294,7 +294,8 @@ def test_socket_mode_from_config_and_unknown_permitted_group_refused(tmp_path):
     p = subprocess.run([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(bad), "--socket",
                         str(tmp_path / "b.sock"), "--clock", "lockstep"], cwd=REPO_ROOT,
                        capture_output=True, text=True, timeout=120)
-    assert p.returncode == 1 and "daemon.permitted_groups: unknown group 'no-such-group-xyz'" in p.stderr
+    assert p.returncode == 1 and "daemon.permitted_groups[0]: no group 'no-such-group-xyz'" in p.stderr
+    assert "Traceback" not in p.stderr
     assert not (tmp_path / "b.sock").exists()
     tight = tmp_path / "tight.toml"
     tight.write_text(text.replace('socket_mode = "0660"', 'socket_mode = "0600"'))

@@ -35,7 +35,7 @@ def engaged(rig):
     loop, board = make_loop(rig, initial_pose=np.zeros(6))
     run(loop, board, 0.05)
     loop.engage()
-    run(loop, board, loop._traj.t_s[-1] + 0.5)
+    run(loop, board, loop._traj.duration_s + 0.5)
     assert loop.state is State.ENGAGED, loop.fault
     return loop, board
 
@@ -55,7 +55,7 @@ def test_off_to_standby_then_engage_from_settled_to_neutral(motion_bed):
     assert np.all(loop.volts == 0)  # valves null in STANDBY
     loop.engage()
     assert loop.state is State.ENGAGING
-    duration = loop._traj.t_s[-1]
+    duration = loop._traj.duration_s
     # 0.38 m of leg travel on all six legs on a 70 l/min pump: slow by physics
     assert duration > 15
     margins = run(loop, board, duration + 1.0, record=lambda lp, b: (
@@ -79,7 +79,7 @@ def test_move_park_and_refusals(motion_bed):
     np.testing.assert_allclose(board.plant.truth.pose, target, atol=2e-3)
     loop.park()
     assert loop.state is State.PARKING
-    run(loop, board, loop._traj.t_s[-1] + 0.5)
+    run(loop, board, loop._traj.duration_s + 0.5)
     assert loop.state is State.STANDBY
     np.testing.assert_allclose(board.plant.truth.pose, loop.settled, atol=3e-3)
 
@@ -178,7 +178,7 @@ def test_shutting_down_in_a_hold_fault_parks(motion_bed):
     loop.setpoint(np.array([0, 0, 0.005, 0, 0, 0]))
     run(loop, board, motion_bed.supervisor.host_timeout_s + 0.2)
     assert loop.state is State.FAULT and loop.regulating_fault
-    run(loop, board, loop._traj.t_s[-1] + 0.2 if loop._traj is not None else 0.2)
+    run(loop, board, loop._traj.duration_s + 0.2 if loop._traj is not None else 0.2)
     loop.park_from_fault()
     assert loop.busy
     while loop.busy:

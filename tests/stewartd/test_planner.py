@@ -47,15 +47,25 @@ def test_refusals_come_back_as_answers(process_planner):
     assert process_planner.poll() is None  # nothing else pending, and it does not block
 
 
-def test_the_loop_holds_while_the_process_plans(motion_bed, process_planner):
+def engaged_with(motion_bed, planner):
+    """Engaged at neutral and at rest; the engage itself needs no planner (a LiveMove)."""
     loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
-    loop.planner = process_planner
+    loop.planner = planner
     run(loop, board, 0.05)
     assert loop.state is State.STANDBY
+    assert loop.engage() is None and loop.trajectory is not None  # followed at once
+    while loop.state is State.ENGAGING:
+        run(loop, board, 0.01)
+    assert loop.state is State.ENGAGED and loop.fault is None
+    run(loop, board, 0.5)
+    return loop, board
+
+
+def test_the_loop_holds_while_the_process_plans(motion_bed, process_planner):
+    loop, board = engaged_with(motion_bed, process_planner)
     y0 = loop.y_m.copy()
-    ticket = loop.engage()
+    ticket = loop.move(np.array([0, 0, 0.01, 0, 0, 0]), 1.0)
     assert ticket is not None and loop.busy and loop.trajectory is None
-    assert loop.state is State.ENGAGING
     # a few cycles while the answer is on its way: the platform is held (under control)
     for _ in range(30):
         run(loop, board, 0.001)
@@ -67,11 +77,11 @@ def test_the_loop_holds_while_the_process_plans(motion_bed, process_planner):
         loop._take_plan(r)
     assert loop.fault is None, loop.fault
     assert loop.plans_done and loop.plans_done[-1][:2] == (ticket, True)
-    # a move planned while engaging is refused at once (not at rest)
+    # a second move while one runs is refused at once (not at rest)
     from stewartd.loop import CommandRefused
 
     with pytest.raises(CommandRefused):
-        loop.move(np.array([0, 0, 0.01, 0, 0, 0]), 1.0)
+        loop.move(np.array([0, 0, 0.02, 0, 0, 0]), 1.0)
     # stop cancels: a late answer to a cancelled plan is ignored
     loop.stop()
     assert not loop.busy and loop.state is State.ENGAGED
@@ -125,32 +135,65 @@ def test_a_cancelled_plan_is_answered_and_a_late_answer_ignored(motion_bed):
     loop.plans_done.clear()
     ticket = loop.move(np.array([0, 0, 0.02, 0, 0, 0]), 1.0)
     loop.stop()  # before its plan came back
-    assert loop.plans_done == [(ticket, False, "cancelled: stopped", 0, 0.0)]
+    assert loop.plans_done == [(ticket, False, "cancelled: stopped", 0, 0.0, None)]
     run(loop, board, 0.01)  # the late answer: ignored, nothing moves
     assert not loop.busy and loop.trajectory is None and loop.state is State.ENGAGED
 
 
 def test_a_dead_planning_process_is_replaced_by_inline_planning(motion_bed):
     """A planner that died (killed, out of memory) must not leave the platform unable to
-    park: the loop plans inline from then on and says so."""
+    park (parking never asks it) nor unable to move: the loop plans inline from then on and
+    says so."""
     planner = ProcessPlanner(CONFIG.read_text(), str(CONFIG))
     try:
-        loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
-        run(loop, board, 0.05)
-        loop.planner = planner
-        loop.engage()
-        while loop.trajectory is None:
-            loop._take_plan(planner.wait(60))
-        while loop.state is State.ENGAGING:
-            run(loop, board, 0.001)
+        loop, board = engaged_with(motion_bed, planner)
         planner._proc.kill()
         planner._proc.join(10)
+        assert loop.move(np.array([0, 0, 0.01, 0, 0, 0]), 1.0) is None  # planned here
+        assert loop.planner_lost and isinstance(loop.planner, InlinePlanner)
+        assert loop.trajectory is not None
+        run(loop, board, 1.5)
+        assert loop.state is State.ENGAGED and not loop.busy and loop.fault is None
         loop.park()
         run(loop, board, 0.01)
         assert loop.state is State.PARKING and loop.trajectory is not None
-        assert loop.planner_lost and isinstance(loop.planner, InlinePlanner)
     finally:
         planner.close()
+
+
+def test_parking_needs_no_planner_even_a_wedged_one(motion_bed):
+    """Review finding: a planning process wedged on a FIFO left park refused ("planning took
+    longer than 30 s"). The loop's own moves (engage, park, a fault's fade or park) are
+    followed live and never wait for the planner."""
+
+    class Wedged:  # a planner that takes requests and never answers
+        inline = False
+
+        def submit(self, *args):
+            return 1
+
+        def poll(self):
+            return None
+
+        def close(self):
+            pass
+
+    loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
+    loop.planner = Wedged()
+    run(loop, board, 0.05)
+    loop.engage()
+    while loop.state is State.ENGAGING:
+        run(loop, board, 0.01)
+    assert loop.state is State.ENGAGED
+    assert loop.move(np.array([0, 0, 0.02, 0, 0, 0]), 2.0) == 1  # waits for the wedged planner
+    run(loop, board, 0.1)
+    assert loop.busy and loop.trajectory is None
+    loop.stop()  # the stuck request is cancelled
+    loop.park()
+    assert loop.trajectory is not None and loop.state is State.PARKING
+    while loop.state is State.PARKING:
+        run(loop, board, 0.05)
+    assert loop.state is State.STANDBY and loop.fault is None
 
 
 def test_a_csv_run_is_read_and_planned_in_the_process(motion_bed, process_planner, tmp_path):

@@ -32,7 +32,7 @@ from stewartd.protocol import (COMMANDS, BadFrame, CommandRefused, CommandServer
                                DaemonTimeout, FrameDecoder, FrameTooLarge, Peer, RequestError,
                                ServerSetupError, SocketInUse, call, encode_frame, parse_request)
 
-MOVES = {"engage", "park", "move", "run", "reset", "setpoint"}
+MOVES = {"engage", "park", "move", "run", "reset", "setpoint", "upload"}
 POSE = [0.01, -0.02, 0.05, 1.0, -2.0, 3.0]
 
 
@@ -290,6 +290,8 @@ def test_every_command_round_trips(path, serve):
         "subscribe": ({"decimation": 10, "duration_s": 1.0}, {"decimation": 10, "duration_s": 1.0}),
         "setpoint": ({"pose": POSE}, {"pose": POSE}),
         "stats": ({"reset": True}, {"reset": True}),
+        "upload": ({"name": "poses.csv", "offset": 0, "data": b"time_s\n"},
+                   {"name": "poses.csv", "offset": 0, "data": b"time_s\n", "final": False}),
     }
     assert set(cases) == set(COMMANDS)
     for cmd, (args, expected) in cases.items():
@@ -521,10 +523,16 @@ def test_a_handler_exception_becomes_internal_error_and_serving_goes_on(path, se
     assert isinstance(logged[0][1], ZeroDivisionError)
 
 
-def test_internal_error_message_names_the_exception(path, serve):
-    serve(handler=lambda cmd, args, peer: 1 / 0)
-    with pytest.raises(DaemonRefused, match="ZeroDivisionError"):
+def test_internal_error_says_nothing_of_the_exception_and_the_log_gets_it(path, serve):
+    logged = []
+    serve(handler=lambda cmd, args, peer: 1 / 0,
+          on_internal_error=lambda cmd, exc, peer: logged.append((cmd, exc)))
+    with pytest.raises(DaemonRefused) as info:
         call(path, "status")
+    assert info.value.code == "internal_error"
+    assert "ZeroDivision" not in info.value.message and "division" not in info.value.message
+    assert "incident 1" in info.value.message and "log" in info.value.message
+    assert len(logged) == 1 and logged[0][0] == "status" and isinstance(logged[0][1], ZeroDivisionError)
 
 
 def test_moving_commands_need_permission_and_safety_commands_never_do(path, serve):
@@ -532,7 +540,8 @@ def test_moving_commands_need_permission_and_safety_commands_never_do(path, serv
     serve(handler=lambda cmd, args, peer: calls.append(cmd) or {}, permitted_uids=set(),
           allow_own_uid=False, allow_root=False)
     args = {"move": {"pose": POSE, "duration_s": 1.0}, "run": {"scenario": "paper-angular"},
-            "subscribe": {"decimation": 1, "duration_s": 1.0}, "setpoint": {"pose": POSE}}
+            "subscribe": {"decimation": 1, "duration_s": 1.0}, "setpoint": {"pose": POSE},
+            "upload": {"name": "p.csv", "offset": 0, "data": b"x"}}
     for cmd in sorted(COMMANDS):
         if cmd in MOVES:
             with pytest.raises(DaemonPermissionDenied) as info:
@@ -542,6 +551,11 @@ def test_moving_commands_need_permission_and_safety_commands_never_do(path, serv
         else:
             assert call(path, cmd, args.get(cmd)) == {}
     assert sorted(calls) == sorted(set(COMMANDS) - MOVES)  # includes stop and estop
+    # reading the statistics is open to all; wiping them (the missed-deadline record) is not
+    with pytest.raises(DaemonPermissionDenied) as info:
+        call(path, "stats", {"reset": True})
+    assert "stats --reset" in info.value.message
+    assert calls.count("stats") == 1
 
 
 @pytest.mark.parametrize("grant", [{"permitted_uids": {os.getuid()}},
