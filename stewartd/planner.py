@@ -161,6 +161,19 @@ def plan_with_info(rig: "RigConfig", profile, internal: bool) -> tuple[LegTrajec
         start = profile.evaluate(np.array([0.0]))[0][0]
         if np.abs(start - np.asarray(recipe.start_pose)).max() > 1e-6:
             raise PlanRefused("the profile must start at the commanded pose (neutral)")
+    if not internal:
+        from stewartd.loop import MoveProfile  # (loop imports this module)
+
+        if isinstance(profile, MoveProfile):
+            # the continuous quintic, whatever its duration: a move of one period sampled at
+            # the loop rate has zero rate at both of its samples (check_trajectory's
+            # differences catch it too; this says the minimum duration)
+            from stewartd.supervisor import CommandRejected, check_move_duration
+
+            try:
+                check_move_duration(rig, profile.a, profile.b, profile.duration_s)
+            except CommandRejected as err:
+                raise PlanRefused(str(err)) from None
     traj = sample(rig, profile, rig.loop.rate_hz)
     if internal:
         m = rig.supervisor.cushion_margin_m

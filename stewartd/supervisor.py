@@ -3,7 +3,8 @@ comes out of every cycle, and says what to do when something is wrong.
 
 Command side (before anything moves): every pose and profile is checked in leg space with the
 workspace margin, against leg speed and acceleration limits (:func:`check_move`,
-:func:`stewartd.trajectory.check_trajectory`), and setpoints are rate-limited each cycle
+:func:`stewartd.trajectory.check_trajectory`), a move's duration against the shortest its legs
+can follow (:func:`check_move_duration`), and setpoints are rate-limited each cycle
 (:meth:`Supervisor.limit_setpoint`), so even a jump that slipped through cannot reach the
 valves as a step.
 
@@ -31,6 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from stewartd.errors import StewartdError
+from stewartd.trajectory import MIN_MOVE_PERIODS, quintic_move_limits
 from stewartd.workspace import check_pose
 
 if TYPE_CHECKING:
@@ -120,6 +122,46 @@ def check_move(rig: "RigConfig", pose) -> None:
     result = check_pose(rig, pose)
     if not result.ok:
         raise CommandRejected(f"pose refused: {result.describe()}")
+
+
+def check_move_duration(rig: "RigConfig", a, b, duration_s: float) -> None:
+    """Refuse a quintic move (the loop's ``MoveProfile``) from pose ``a`` to pose ``b`` (m and
+    rad) over ``duration_s`` that is shorter than
+    :func:`~stewartd.trajectory.quintic_min_duration_s`: at that duration some leg would
+    exceed ``workspace.max_leg_speed_m_s`` or ``max_leg_accel_m_s2`` (or the move would last
+    fewer than ten control periods). The message names the leg that sets the minimum, its
+    travel, the limits and the minimum, rounded up to the millisecond so that a retry with the
+    printed value passes. Takes about 3 ms (the leg path is sampled densely): call it where the
+    move is planned, not in a control cycle."""
+    duration = float(duration_s)
+    if not (math.isfinite(duration) and duration > 0):
+        raise CommandRejected(f"move refused: the duration must be a positive time, got "
+                              f"{duration_s!r}")
+    try:
+        limits = quintic_move_limits(rig, a, b)
+    except ValueError as err:
+        raise CommandRejected(f"move refused: {err}") from None
+    if duration >= limits.duration_s:
+        return None
+    ws = rig.workspace
+    # the minimum in whole milliseconds, rounded up: the printed value passes on a retry
+    ms = math.ceil(limits.duration_s * 1e3)
+    while ms > 1 and (ms - 1) / 1e3 >= limits.duration_s:
+        ms -= 1
+    while ms / 1e3 < limits.duration_s:
+        ms += 1
+    need = f"{ms / 1e3:.3f} s"
+    if limits.limited_by == "periods":
+        why = (f"a move lasts at least {MIN_MOVE_PERIODS} control periods, {need} at "
+               f"{rig.loop.rate_hz:g} Hz (the minimum for this move)")
+    else:
+        leg = limits.leg
+        why = (f"leg {leg} travels {limits.travel_m[leg - 1] * 1e3:.1f} mm and needs at least "
+               f"{need} to stay within {ws.max_leg_speed_m_s:.3f} m/s and "
+               f"{ws.max_leg_accel_m_s2:.2f} m/s^2 (the minimum for this move; the "
+               f"{limits.limited_by} limit sets it)")
+    shown = f"{duration:.3f} s" if duration >= 1e-3 else f"{duration:g} s"
+    raise CommandRejected(f"move refused: {shown} is too short for this move: {why}")
 
 
 class Supervisor:

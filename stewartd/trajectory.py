@@ -12,7 +12,15 @@ a :class:`LegTrajectory` at the loop rate, through inverse kinematics and the Ja
 
 and :func:`check_trajectory` refuses it, naming the first time and the limit broken, unless
 every sample is inside the workspace (legs with margin, axis limits, conditioning) and every leg
-speed and acceleration is inside ``workspace.max_leg_speed_m_s`` and ``max_leg_accel_m_s2``.
+speed and acceleration is inside ``workspace.max_leg_speed_m_s`` and ``max_leg_accel_m_s2``:
+both the profile's analytic rates at the samples and what the loop actually commands, the leg
+lengths ``y_d`` from one period to the next (first and second divided differences, with the
+loop's hold before and after the segment), so that a motion over a few periods cannot hide its
+speed between the samples.
+
+:func:`quintic_min_duration_s` is the shortest duration of a quintic move (the loop's
+``MoveProfile``) between two poses that keeps every leg within those limits
+(:func:`quintic_move_limits` says which leg and which limit set it).
 
 Profiles: :class:`SineProfile` (sums of sines per axis, the paper's test signal),
 :class:`StepProfile` (a C2 smoothed step), :class:`CsvProfile` (playback of timed poses through a
@@ -48,9 +56,10 @@ if TYPE_CHECKING:
     from stewartd.config import RigConfig
 
 __all__ = [
-    "AXES", "CsvProfile", "LegTrajectory", "Profile", "Ramped", "SineProfile", "StepProfile",
-    "TrajectoryError", "TrajectoryFileError", "TrajectoryRefused", "check_trajectory", "sample",
-    "smoothstep",
+    "AXES", "CsvProfile", "LegTrajectory", "MIN_MOVE_PERIODS", "Profile", "QUINTIC_PEAK_ACCEL",
+    "QUINTIC_PEAK_RATE", "QUINTIC_SAFETY", "QuinticLimits", "Ramped", "SineProfile",
+    "StepProfile", "TrajectoryError", "TrajectoryFileError", "TrajectoryRefused",
+    "check_trajectory", "quintic_min_duration_s", "quintic_move_limits", "sample", "smoothstep",
 ]
 
 
@@ -84,8 +93,10 @@ class TrajectoryRefused(TrajectoryError):
     (``"workspace"``, ``"speed"`` or ``"acceleration"``), ``what`` (``"leg 3"``, ``"roll"``,
     ``"condition number of J"`` or ``"pose"``), ``limit`` (the limit as text with its unit),
     ``value`` (SI: the leg length in m, the axis value in m or rad, the condition number, or the
-    magnitude of the leg speed in m/s or acceleration in m/s^2), and ``details`` (every limit
-    the sample breaks, one sentence each; the message names the first).
+    magnitude of the leg speed in m/s or acceleration in m/s^2: the profile's at the sample, or
+    the commanded lengths' mean speed over a period or second difference when those break the
+    limit, see :func:`check_trajectory`), and ``details`` (every limit the sample breaks, one
+    sentence each; the message names the first).
     """
 
     def __init__(self, time_s: float, index: int, kind: str, what: str, limit: str,
@@ -634,59 +645,316 @@ def _first_index(bad: np.ndarray) -> int | None:
     return int(rows[0]) if len(rows) else None
 
 
-def check_trajectory(rig: "RigConfig", traj: LegTrajectory, margin_m: float | None = None) -> None:
+#: Bound on the rounding of a leg length computed from a pose, in units of
+#: ``eps * max |y_d|``: measured 1.2 on both reference rigs (20 000 reachable poses, float64
+#: against an 80-bit long double evaluation of the same formula); 16 leaves a margin of 13.
+LEG_ROUNDING_ULPS = 16.0
+
+
+def _time_digits(h: float) -> int:
+    """Decimals that tell apart times ``h`` apart (3 at 1 kHz, more at faster rates)."""
+    return max(3, min(6, math.ceil(-math.log10(h) - 1e-9))) if h > 0 else 6
+
+
+def _command_differences(traj: LegTrajectory, speed_limit: float, accel_limit: float,
+                         held_y: np.ndarray | None, period_s: float):
+    """What the loop commands between samples: mean leg speeds over each period and second
+    divided differences of ``y_d`` held at ``held_y`` (default ``y_d[0]``) for a period before
+    the first sample and at ``y_d[-1]`` for a period after the last (the loop holds there).
+
+    Returns ``(v, too_fast, acc, too_hard, h)``: ``v`` (N + 1, 6), where row j is the mean speed
+    over the period ending at sample j (row 0: from the hold to ``y_d[0]``; row N: the hold
+    after, always 0); ``acc`` (N, 6), the second divided difference centred on sample k (over
+    rows k and k + 1 of ``v``); ``too_fast`` and ``too_hard`` whether they break the limits
+    beyond rounding; ``h`` (N + 1,) the periods (the first and last repeat their neighbours;
+    ``period_s`` when there is a single sample).
+    """
+    y = np.asarray(traj.y_d, dtype=float)
+    t = np.asarray(traj.t_s, dtype=float)
+    n = len(t)
+    h_in = np.diff(t)
+    if n >= 2 and not np.all(h_in > 0):
+        raise TrajectoryError("the sample times of a trajectory must increase strictly")
+    first, last = (float(h_in[0]), float(h_in[-1])) if n >= 2 else (period_s, period_s)
+    h = np.concatenate([[first], h_in, [last]])
+    start = y[0] if held_y is None else np.asarray(held_y, dtype=float).reshape(6)
+    dy = np.empty((n + 1, 6))
+    dy[0] = y[0] - start
+    dy[1:n] = np.diff(y, axis=0)
+    dy[n] = 0.0  # held at y_d[-1] after the segment
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.abs(y[np.isfinite(y)])
+        scale = max(1.0, float(finite.max())) if finite.size else 1.0  # m
+        delta = LEG_ROUNDING_ULPS * np.finfo(float).eps * scale
+        v = dy / h[:, None]
+        # a difference of two lengths each within delta of the exact one: 2 delta / h
+        too_fast = ~(np.abs(v) <= speed_limit + 2.0 * delta / h[:, None])
+        acc = 2.0 * (v[1:] - v[:-1]) / (h[1:] + h[:-1])[:, None]
+        # (2 delta / h_a + 2 delta / h_b) * 2 / (h_a + h_b) = 4 delta / (h_a h_b)
+        too_hard = ~(np.abs(acc) <= accel_limit + (4.0 * delta / (h[1:] * h[:-1]))[:, None])
+    return v, too_fast, acc, too_hard, h
+
+
+def check_trajectory(rig: "RigConfig", traj: LegTrajectory, margin_m: float | None = None,
+                     held_y=None) -> None:
     """Refuse ``traj`` at its first sample that leaves the workspace or asks too much of a leg.
 
     Every sample must pass :func:`~stewartd.workspace.check_poses` (legs inside the stroke less
     ``margin_m``, default ``workspace.leg_margin_m``; axis limits; conditioning), and every leg
     must keep ``|yd_d| <= workspace.max_leg_speed_m_s`` and ``|ydd_d| <= max_leg_accel_m_s2``
-    (NaN breaks every limit). Raises :class:`TrajectoryRefused` for the earliest offending
-    sample; at that sample a workspace violation is reported before speed, speed before
-    acceleration, and the lowest-numbered leg first (``details`` lists them all). Returns None
-    when the whole trajectory is fine.
+    (NaN breaks every limit).
+
+    The loop does not follow the analytic rates between samples: it commands ``y_d[k]`` in
+    cycle k and holds ``held_y`` (default ``y_d[0]``: a segment starts where the loop holds,
+    which :class:`~stewartd.loop.MoveProfile` and ``ControlLoop.run`` ensure) before the
+    segment and ``y_d[-1]`` after it. So the commanded lengths are checked too, with the
+    periods ``h`` from ``traj.t_s``:
+
+    - the mean speed over each period, ``|y_d[k+1] - y_d[k]| / h_k`` (and from ``held_y`` to
+      ``y_d[0]``), against the speed limit. For any profile it is the mean of the leg's speed
+      over the period (the fundamental theorem of calculus), so a profile whose continuous leg
+      speed is within the limit passes it.
+    - the second divided difference ``2 (v_k - v_{k-1}) / (h_{k-1} + h_k)`` of the held
+      sequence against the acceleration limit. For a leg length that is C1 with a piecewise
+      continuous second derivative (every profile here, the clamped spline's ends and the
+      holds included) it is a weighted mean of the leg acceleration over the two periods (the
+      weight is the hat function, positive, of unit mass), so a profile whose continuous leg
+      acceleration is within the limit passes it too; a profile that does not start at rest
+      (a velocity step from the hold) does not.
+
+    The only allowance is for rounding: each leg length is within ``delta = 16 eps max(1 m,
+    max|y_d|)`` of its exact value (:data:`LEG_ROUNDING_ULPS`), so a mean speed may be off by
+    ``2 delta / h`` (1.4e-11 m/s at 1 kHz on a 1.9 m leg) and a second difference by
+    ``4 delta / (h_a h_b)`` (2.7e-8 m/s^2). These refusals catch what the analytic samples
+    miss: a 25 mm quintic move over one period has zero rate and acceleration at both of its
+    samples, and its legs move at 20 m/s between them.
+
+    Raises :class:`TrajectoryRefused` for the earliest offending sample. A mean speed over the
+    period ending at sample k and a second difference over the periods either side of sample
+    k - 1 are reported at sample k (the last sample for the hold after): the leg has broken
+    the limit by then, and a limit crossed while rising is reported at the sample where the
+    analytic value crosses it. At that sample a workspace violation is reported before speed,
+    speed before acceleration, the analytic value before the commanded difference, and the
+    lowest-numbered leg first (``details`` lists them all). Returns None when the whole
+    trajectory is fine.
     """
     ws = rig.workspace
+    n = len(traj.t_s)
+    if n == 0:
+        return None
     report = check_poses(rig, traj.pose, margin_m)
     k_pose = report.first_failure()
     too_fast = ~(np.abs(traj.yd_d) <= ws.max_leg_speed_m_s)
     too_hard = ~(np.abs(traj.ydd_d) <= ws.max_leg_accel_m_s2)
+    v, fast_cmd, acc, hard_cmd, h = _command_differences(
+        traj, ws.max_leg_speed_m_s, ws.max_leg_accel_m_s2, held_y, 1.0 / rig.loop.rate_hz)
+    # reported at sample j: the mean speed of row j of v (rows 0..N-1; row N, the hold after,
+    # is 0) and the second difference centred on sample j - 1; the one centred on the last
+    # sample is reported there too
+    fast_at = fast_cmd[:n]
+    hard_at = np.zeros((n, 6), dtype=bool)
+    hard_at[1:] = hard_cmd[:n - 1]
+    hard_at[n - 1] |= hard_cmd[n - 1]
     k_speed = _first_index(too_fast)
     k_accel = _first_index(too_hard)
-    found = [k for k in (k_pose, k_speed, k_accel) if k is not None]
+    k_speed_cmd = _first_index(fast_at)
+    k_accel_cmd = _first_index(hard_at)
+    found = [k for k in (k_pose, k_speed, k_accel, k_speed_cmd, k_accel_cmd) if k is not None]
     if not found:
         return None
     k = min(found)
     t = float(traj.t_s[k])
     refusals = []  # (kind, what, limit, value, reason)
     if k == k_pose:
-        for v in report.violations(k):
-            if v.kind in ("leg_min", "leg_max"):
-                refusals.append(("workspace", f"leg {v.index}", f"{v.limit:.4f} m", v.value,
-                                 v.describe()))
-            elif v.kind == "axis":
-                limit = (f"+/-{math.degrees(v.limit):.2f} deg" if _ANGULAR[v.index]
-                         else f"+/-{v.limit * 1e3:.1f} mm")
-                refusals.append(("workspace", AXES[v.index], limit, v.value, v.describe()))
+        for viol in report.violations(k):
+            if viol.kind in ("leg_min", "leg_max"):
+                refusals.append(("workspace", f"leg {viol.index}", f"{viol.limit:.4f} m",
+                                 viol.value, viol.describe()))
+            elif viol.kind == "axis":
+                limit = (f"+/-{math.degrees(viol.limit):.2f} deg" if _ANGULAR[viol.index]
+                         else f"+/-{viol.limit * 1e3:.1f} mm")
+                refusals.append(("workspace", AXES[viol.index], limit, viol.value,
+                                 viol.describe()))
             else:
-                refusals.append(("workspace", "condition number of J", f"{v.limit:g}", v.value,
-                                 v.describe()))
+                refusals.append(("workspace", "condition number of J", f"{viol.limit:g}",
+                                 viol.value, viol.describe()))
         if not refusals:  # a non-finite pose: check_poses refuses it without a named limit
             refusals.append(("workspace", "pose", "finite", math.nan,
                              f"the pose {traj.pose[k].tolist()} is not finite"))
+    speed_limit = f"{ws.max_leg_speed_m_s:.3f} m/s"
+    accel_limit = f"{ws.max_leg_accel_m_s2:.2f} m/s^2"
     for i in np.flatnonzero(too_fast[k]):
         value = abs(float(traj.yd_d[k, i]))
         shown, limit = _distinct(value, ws.max_leg_speed_m_s, 3)
-        refusals.append(("speed", f"leg {i + 1}", f"{ws.max_leg_speed_m_s:.3f} m/s", value,
+        refusals.append(("speed", f"leg {i + 1}", speed_limit, value,
                          f"leg {i + 1} speed {shown} m/s is above the limit {limit} m/s"))
+    t_s = np.asarray(traj.t_s, dtype=float)
+    digits = _time_digits(float(h[k]))
+
+    def period(j: int) -> str:  # row j of v: the period ending at sample j
+        if j == 0:
+            if held_y is None:
+                return "held before the profile"
+            return f"from where the loop holds to t = {t_s[0]:.{digits}f} s"
+        if j >= n:
+            return "held after the profile"
+        return f"t = {t_s[j - 1]:.{digits}f} s to {t_s[j]:.{digits}f} s"
+
+    for i in np.flatnonzero(fast_at[k]):
+        value = abs(float(v[k, i]))
+        shown, limit = _distinct(value, ws.max_leg_speed_m_s, 3)
+        travel = abs(float(v[k, i] * h[k]))
+        refusals.append((
+            "speed", f"leg {i + 1}", speed_limit, value,
+            f"the command moves leg {i + 1} {travel * 1e3:.1f} mm in one period ({period(k)}): "
+            f"a mean speed of {shown} m/s, above the limit {limit} m/s"))
     for i in np.flatnonzero(too_hard[k]):
         value = abs(float(traj.ydd_d[k, i]))
         shown, limit = _distinct(value, ws.max_leg_accel_m_s2, 2)
-        refusals.append(("acceleration", f"leg {i + 1}", f"{ws.max_leg_accel_m_s2:.2f} m/s^2",
-                         value, f"leg {i + 1} acceleration {shown} m/s^2 is above the limit "
-                                f"{limit} m/s^2"))
+        refusals.append(("acceleration", f"leg {i + 1}", accel_limit, value,
+                         f"leg {i + 1} acceleration {shown} m/s^2 is above the limit "
+                         f"{limit} m/s^2"))
+    centres = ([k - 1] if k >= 1 else []) + ([k] if k == n - 1 else [])
+    for i in np.flatnonzero(hard_at[k]):
+        c = next(c for c in centres if hard_cmd[c, i])
+        value = abs(float(acc[c, i]))
+        shown, limit = _distinct(value, ws.max_leg_accel_m_s2, 2)
+        refusals.append((
+            "acceleration", f"leg {i + 1}", accel_limit, value,
+            f"the command changes the mean speed of leg {i + 1} from {float(v[c, i]):.3f} m/s "
+            f"({period(c)}) to {float(v[c + 1, i]):.3f} m/s ({period(c + 1)}): {shown} m/s^2, "
+            f"above the limit {limit} m/s^2"))
     kind, what, limit, value, reason = refusals[0]
     raise TrajectoryRefused(t, k, kind, what, limit, value, reason,
                             tuple(r[4] for r in refusals))
+
+
+# ---------------------------------------------------------------------------------------------
+# Quintic moves
+
+
+#: The quintic smoothstep's peak rate: ``max S'(s) = S'(1/2) = 30 (1/4)^2 = 15/8``.
+QUINTIC_PEAK_RATE = 15.0 / 8.0
+#: Its peak acceleration: ``S''(s) = 60 s (1 - s) (1 - 2 s)`` peaks where ``S''' = 60 (1 - 6 s
+#: + 6 s^2) = 0``, at ``s = 1/2 -+ sqrt(3)/6``, where ``s (1 - s) = 1/6`` and ``|1 - 2 s| =
+#: 1/sqrt(3)``: ``|S''| = 10 / sqrt(3)``.
+QUINTIC_PEAK_ACCEL = 10.0 / math.sqrt(3.0)
+#: The shortest move, in control periods: shorter than this the loop's rate limiter and the
+#: valves (a 13 ms spool) cannot follow the profile's shape anyway.
+MIN_MOVE_PERIODS = 10
+#: Applied to the duration at which the sampled peaks meet a limit exactly: covers the grid's
+#: underestimate of the peaks (below 5e-5 of a peak with 401 points, see
+#: :func:`quintic_move_limits`) two hundred times over; at the minimum the leg that sets it
+#: peaks 1 % (speed) or 2 % (acceleration) below its limit.
+QUINTIC_SAFETY = 1.01
+_QUINTIC_POINTS = 401
+
+
+@dataclass(frozen=True)
+class QuinticLimits:
+    """What limits a quintic move from pose ``a`` to pose ``b`` (see :func:`quintic_move_limits`).
+
+    ``peak_rate_m`` (6,): per leg ``max |dy/dtau|`` (m) over the normalised time ``tau = t / T``,
+    so the leg's peak speed over a duration ``T`` is ``peak_rate_m / T``; ``peak_accel_m`` (6,):
+    ``max |d2y/dtau2|`` (m), the peak acceleration being ``peak_accel_m / T^2``; ``travel_m``
+    (6,): the length of each leg's path (its net change when it moves one way, as it does on a
+    short move); ``exact_s`` (6,): per leg the duration at which its sampled peak speed or
+    acceleration meets its limit exactly; ``duration_s``: the minimum,
+    ``max(QUINTIC_SAFETY * max(exact_s), MIN_MOVE_PERIODS / rate_hz)``; ``leg`` (1-based) the
+    leg that sets it and ``limited_by`` which limit (``"speed"``, ``"acceleration"`` or
+    ``"periods"``, the shortest move the loop makes).
+    """
+
+    duration_s: float
+    leg: int
+    limited_by: str
+    exact_s: np.ndarray
+    travel_m: np.ndarray
+    peak_rate_m: np.ndarray
+    peak_accel_m: np.ndarray
+
+
+def _pose6(name: str, pose) -> np.ndarray:
+    pose = np.asarray(pose, dtype=float)
+    if pose.shape != (6,) or not np.all(np.isfinite(pose)):
+        raise TrajectoryError(f"{name}: a pose is six finite numbers (m and rad), got "
+                              f"{pose.tolist()}")
+    return pose
+
+
+def quintic_move_limits(rig: "RigConfig", a, b, points: int = _QUINTIC_POINTS) -> QuinticLimits:
+    """The leg speeds and accelerations of a quintic move ``q(t) = a + S(t / T) (b - a)`` (the
+    loop's ``MoveProfile``; ``S`` the :func:`smoothstep`) and the shortest ``T`` that keeps them
+    within ``workspace.max_leg_speed_m_s`` and ``max_leg_accel_m_s2``.
+
+    The leg lengths are not linear in the pose, so the leg path is sampled densely: at
+    ``points`` (made odd, so that tau = 1/2 is one) normalised times ``tau`` in [0, 1] plus the
+    straight line's acceleration peaks ``1/2 -+ sqrt(3)/6``, with ``s = S(tau)`` and, along the
+    pose line ``q(s) = a + s d`` (``d = b - a``), ``dy/ds = J(q) d`` and ``d2y/ds2 = J_dot(q, d)
+    d`` (batched: :func:`~stewartd.kinematics.jacobian_many`, :func:`jdot_qdot_many`). By the
+    chain rule
+
+    .. math::
+
+        \\frac{dy}{dt} = \\frac{y'(s) S'(\\tau)}{T}, \\qquad
+        \\frac{d^2y}{dt^2} = \\frac{y''(s) S'(\\tau)^2 + y'(s) S''(\\tau)}{T^2}
+
+    so a leg's peak speed is ``R / T`` and its peak acceleration ``A / T^2``, with ``R`` and
+    ``A`` the sampled maxima over tau, and both limits hold from ``T = max(R / v_max,
+    sqrt(A / a_max))`` on. For a straight line in leg space (``y'`` constant, no ``y''``) that
+    is the closed form ``R = 15/8 dy`` (:data:`QUINTIC_PEAK_RATE`) and ``A = 10/sqrt(3) dy``
+    (:data:`QUINTIC_PEAK_ACCEL`). The grid's maximum of a peak ``f`` is at most
+    ``max|f''| h^2 / 8`` below the true one (the peak lies within ``h / 2`` of a point): for
+    the straight line ``2 h^2`` of the speed and ``8 h^2`` of the acceleration, below 5e-5 with
+    401 points (``h = 1/400``; 1001 points change the minimum by less than 1e-5 of it);
+    :data:`QUINTIC_SAFETY` covers it. The minimum is at least
+    :data:`MIN_MOVE_PERIODS` (10) periods of ``rig.loop.rate_hz``: a shorter move is shorter
+    than the rate limiter and the valves' 13 ms spool can follow. The path's workspace is not
+    checked here (:func:`check_trajectory` does that). Takes about 3 ms: plan it, do not run it
+    in a control cycle.
+    """
+    a = _pose6("a", a)
+    b = _pose6("b", b)
+    points = int(points)
+    if points < 3:
+        raise TrajectoryError(f"points must be at least 3, got {points}")
+    points += 1 - points % 2
+    r3 = math.sqrt(3.0) / 6.0
+    tau = np.union1d(np.linspace(0.0, 1.0, points), [0.5 - r3, 0.5 + r3])
+    s, sd, sdd = smoothstep(tau)
+    d = b - a
+    q = a + np.outer(s, d)
+    y = inverse_many(rig, q)
+    y1 = np.einsum("nij,j->ni", jacobian_many(rig, q), d)  # dy/ds
+    y2 = jdot_qdot_many(rig, q, np.broadcast_to(d, q.shape))  # d2y/ds2 (no q'' on a line)
+    rate = np.abs(y1 * sd[:, None]).max(axis=0)
+    accel = np.abs(y2 * (sd * sd)[:, None] + y1 * sdd[:, None]).max(axis=0)
+    travel = np.abs(np.diff(y, axis=0)).sum(axis=0)
+    ws = rig.workspace
+    t_speed = rate / ws.max_leg_speed_m_s
+    t_accel = np.sqrt(accel / ws.max_leg_accel_m_s2)
+    exact = np.maximum(t_speed, t_accel)
+    # the lowest-numbered leg among those that set it (the legs of a pure heave tie, to rounding)
+    leg = int(np.flatnonzero(exact >= exact.max() * (1.0 - 1e-9))[0])
+    floor = MIN_MOVE_PERIODS / rig.loop.rate_hz
+    duration = QUINTIC_SAFETY * float(exact[leg])
+    if duration < floor:
+        duration, limited_by = floor, "periods"
+    else:
+        limited_by = "speed" if t_speed[leg] >= t_accel[leg] else "acceleration"
+    return QuinticLimits(duration, leg + 1, limited_by,
+                         *(_frozen(x) for x in (exact, travel, rate, accel)))
+
+
+def quintic_min_duration_s(rig: "RigConfig", a, b) -> float:
+    """The shortest duration (s) of a quintic smoothstep move from pose ``a`` to pose ``b`` (m
+    and rad; the loop's ``MoveProfile``) that keeps every leg within
+    ``workspace.max_leg_speed_m_s`` and ``max_leg_accel_m_s2``: the duration at which the
+    sampled peaks meet the limits exactly, times :data:`QUINTIC_SAFETY` (1.01), and never less
+    than :data:`MIN_MOVE_PERIODS` (10) periods of ``rig.loop.rate_hz`` (10 ms at 1 kHz: a
+    shorter motion is shorter than the rate limiter and the valves' 13 ms spool can follow).
+    See :func:`quintic_move_limits` for the method and for which leg and limit set it."""
+    return quintic_move_limits(rig, a, b).duration_s
 
 
 class SumProfile(Profile):

@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stewartd.config import parse_rig
-from stewartd.supervisor import CommandRejected, Reaction, Supervisor, check_move
+from stewartd.loop import MoveProfile
+from stewartd.supervisor import (CommandRejected, Reaction, Supervisor, check_move,
+                                 check_move_duration)
+from stewartd.trajectory import (check_trajectory, quintic_min_duration_s, quintic_move_limits,
+                                 sample)
 
 
 def healthy(rig):
@@ -232,3 +239,72 @@ def test_a_frozen_lvdt_under_an_oscillating_command_is_caught(motion_bed, amplit
             break
     assert fired is not None and fired[0].code == "sensor_frozen" and fired[0].values["leg"] == 1
     assert fired[1] < 3.0  # frozen_s of asked-for travel accumulates within a few periods
+
+
+# -- the duration of a move ----------------------------------------------------------------------
+
+HEAVE_25MM = np.array([0.0, 0.0, 0.025, 0.0, 0.0, 0.0])
+
+
+def test_a_move_over_one_period_is_refused_and_the_refusal_names_the_minimum(rig):
+    # `move 0 0 0.025 0 0 0 --duration 0.001`: the move that put the valves on the rail.
+    with pytest.raises(CommandRejected) as info:
+        check_move_duration(rig, np.zeros(6), HEAVE_25MM, 0.001)
+    message = str(info.value)
+    assert isinstance(info.value, ValueError)
+    minimum = quintic_min_duration_s(rig, np.zeros(6), HEAVE_25MM)
+    travel = abs(rig.solver.inverse(HEAVE_25MM)[0] - rig.solver.inverse(np.zeros(6))[0])
+    shown = re.search(r"needs at least (\d+\.\d{3}) s", message)
+    assert shown is not None, message
+    # the minimum rounded up to the millisecond, so that a retry with the printed value passes
+    printed = float(shown.group(1))
+    assert minimum <= printed < minimum + 0.001
+    assert message == (
+        f"move refused: 0.001 s is too short for this move: leg 1 travels {travel * 1e3:.1f} mm "
+        f"and needs at least {printed:.3f} s to stay within 0.150 m/s and 3.00 m/s^2 (the "
+        "minimum for this move; the speed limit sets it)")
+    check_move_duration(rig, np.zeros(6), HEAVE_25MM, printed)
+    check_move_duration(rig, np.zeros(6), HEAVE_25MM, minimum)  # the minimum itself passes
+    # and what the retry plans passes the trajectory check at the loop rate
+    traj = sample(rig, MoveProfile(np.zeros(6), HEAVE_25MM, printed))
+    assert check_trajectory(rig, traj) is None
+
+
+def test_move_duration_refusals_for_tiny_moves_and_bad_arguments(motion_bed):
+    rig = motion_bed
+    with pytest.raises(CommandRejected, match=r"^move refused: 0\.005 s is too short for this "
+                       r"move: a move lasts at least 10 control periods, 0\.010 s at 1000 Hz"):
+        check_move_duration(rig, np.zeros(6), [0, 0, 1e-6, 0, 0, 0], 0.005)
+    check_move_duration(rig, np.zeros(6), [0, 0, 1e-6, 0, 0, 0], 0.010)
+    with pytest.raises(CommandRejected, match=r"0\.0002 s is too short"):
+        check_move_duration(rig, np.zeros(6), HEAVE_25MM, 0.0002)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(CommandRejected, match="positive time"):
+            check_move_duration(rig, np.zeros(6), HEAVE_25MM, bad)
+    with pytest.raises(CommandRejected, match="^move refused: b: a pose is six finite"):
+        check_move_duration(rig, np.zeros(6), [0, 0, float("nan"), 0, 0, 0], 1.0)
+
+
+def test_a_5_degree_roll_is_refused_below_its_minimum_naming_the_leg_that_sets_it(motion_bed):
+    rig = motion_bed
+    roll = np.array([0, 0, 0, math.radians(5), 0, 0])
+    limits = quintic_move_limits(rig, np.zeros(6), roll)
+    with pytest.raises(CommandRejected) as info:
+        check_move_duration(rig, np.zeros(6), roll, 0.5)
+    leg = limits.leg
+    assert int(np.argmax(limits.travel_m)) + 1 == leg  # the leg that travels furthest
+    assert (f"leg {leg} travels {limits.travel_m[leg - 1] * 1e3:.1f} mm and needs at least "
+            in str(info.value))
+    check_move_duration(rig, np.zeros(6), roll, limits.duration_s)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(heave=st.floats(-0.03, 0.03), roll_deg=st.floats(-5.0, 5.0), factor=st.floats(0.3, 2.0))
+def test_move_duration_is_refused_exactly_below_the_minimum(motion_bed, heave, roll_deg, factor):
+    b = np.array([0, 0, heave, math.radians(roll_deg), 0, 0])
+    minimum = quintic_min_duration_s(motion_bed, np.zeros(6), b)
+    if factor < 1.0:
+        with pytest.raises(CommandRejected, match="is too short for this move"):
+            check_move_duration(motion_bed, np.zeros(6), b, factor * minimum)
+    else:
+        assert check_move_duration(motion_bed, np.zeros(6), b, factor * minimum) is None

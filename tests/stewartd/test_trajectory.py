@@ -9,13 +9,21 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from stewartd import kinematics as kin
 from stewartd.errors import StewartdError
+from stewartd.loop import MoveProfile
+from stewartd.scenario import load_scenario
 from stewartd.trajectory import (
+    LEG_ROUNDING_ULPS,
+    MIN_MOVE_PERIODS,
+    QUINTIC_PEAK_ACCEL,
+    QUINTIC_PEAK_RATE,
+    QUINTIC_SAFETY,
     CsvProfile,
+    Profile,
     Ramped,
     SineProfile,
     StepProfile,
@@ -24,10 +32,13 @@ from stewartd.trajectory import (
     TrajectoryRefused,
     check_trajectory,
     jdot_qdot_many,
+    quintic_min_duration_s,
+    quintic_move_limits,
     sample,
     sample_times,
+    smoothstep,
 )
-from stewartd.workspace import AXES, check_poses
+from stewartd.workspace import AXES, check_poses, sample_reachable
 
 EPS = np.finfo(float).eps
 
@@ -557,3 +568,291 @@ def test_ramped_sines_start_and_end_at_rest(terms, duration_s, ramp_fraction):
     # 0 <= w <= 1 holds in floating point and rounding is monotone.
     t = np.linspace(0.0, T, 201)
     assert (np.abs(p.evaluate(t)[0]) <= np.abs(base.evaluate(t)[0])).all()
+
+
+# -- what the loop commands between samples ----------------------------------------------------
+
+HEAVE_25MM = np.array([0.0, 0.0, 0.025, 0.0, 0.0, 0.0])
+ROLL_5DEG = np.array([0.0, 0.0, 0.0, math.radians(5.0), 0.0, 0.0])
+
+
+def test_a_quintic_move_over_one_period_is_refused_by_the_difference_check(rig):
+    # The defect: 25 mm of heave in 1 ms. Sampled at 1 kHz it has samples at 0 and 1 ms only,
+    # where the quintic's rate and acceleration are exactly zero: the analytic values see
+    # nothing. The commanded lengths jump by the whole leg travel in one period.
+    traj = sample(rig, MoveProfile(np.zeros(6), HEAVE_25MM, 0.001))
+    assert len(traj) == 2 and not traj.yd_d.any() and not traj.ydd_d.any()
+    with pytest.raises(TrajectoryRefused) as info:
+        check_trajectory(rig, traj)
+    err = info.value
+    travel = abs(traj.y_d[1, 0] - traj.y_d[0, 0])
+    assert travel > 0.02  # a leg travels about 20.6 mm of the 25 mm heave
+    assert (err.index, err.time_s, err.kind, err.what) == (1, 0.001, "speed", "leg 1")
+    assert err.value == pytest.approx(travel / 0.001, rel=1e-12)  # ~20.6 m/s
+    assert err.limit == "0.150 m/s"
+    assert str(err) == (
+        f"profile refused at t = 0.001 s: the command moves leg 1 {travel * 1e3:.1f} mm in one "
+        f"period (t = 0.000 s to 0.001 s): a mean speed of {travel / 0.001:.3f} m/s, above the "
+        "limit 0.150 m/s")
+    # every leg is named, and the acceleration from the hold into that jump too
+    assert len(err.details) == 12
+    assert sum("m/s^2, above the limit 3.00 m/s^2" in d for d in err.details) == 6
+    assert "held before the profile" in err.details[6]
+
+
+def test_a_short_move_within_the_speed_limit_is_refused_for_its_acceleration(motion_bed):
+    # 0.05 mm of heave over two periods: the commanded lengths move ~0.02 mm a period
+    # (0.02 m/s, within the speed limit), and the analytic values at the three samples are
+    # within both limits (S'' is zero at 0, 1/2 and 1). But the leg goes from rest (the hold
+    # before the move) to 0.02 m/s in a period: ~20 m/s^2, against 3 m/s^2.
+    rig = motion_bed
+    traj = sample(rig, MoveProfile(np.zeros(6), [0, 0, 5e-5, 0, 0, 0], 0.002))
+    assert len(traj) == 3
+    assert np.abs(traj.yd_d).max() < rig.workspace.max_leg_speed_m_s
+    # (at mid-move only the velocity-squared term J_dot q_dot: 5e-4 m/s^2)
+    assert np.abs(traj.ydd_d).max() < 1e-3
+    assert np.abs(np.diff(traj.y_d, axis=0)).max() / 0.001 < rig.workspace.max_leg_speed_m_s
+    with pytest.raises(TrajectoryRefused) as info:
+        check_trajectory(rig, traj)
+    err = info.value
+    v1 = (traj.y_d[1, 0] - traj.y_d[0, 0]) / 0.001
+    assert (err.index, err.kind, err.what) == (1, "acceleration", "leg 1")
+    # the second divided difference centred on sample 0, with the hold a period before it:
+    # 2 (v1 - 0) / (h + h) = v1 / h
+    assert err.value == pytest.approx(v1 / 0.001, rel=1e-9) and err.value > 10.0
+    assert "from 0.000 m/s (held before the profile) to " in str(err)
+    assert "m/s^2, above the limit 3.00 m/s^2" in str(err)
+
+
+def test_a_jump_from_where_the_loop_holds_is_refused(motion_bed):
+    rig = motion_bed
+    traj = sample(rig, MoveProfile(np.zeros(6), HEAVE_25MM, 1.0))
+    assert check_trajectory(rig, traj) is None  # held where it starts (the default)
+    assert check_trajectory(rig, traj, held_y=traj.y_d[0]) is None
+    held = traj.y_d[0].copy()
+    held[4] -= 0.001  # the loop holds leg 5 1 mm short of where the profile starts
+    with pytest.raises(TrajectoryRefused) as info:
+        check_trajectory(rig, traj, held_y=held)
+    err = info.value
+    assert (err.index, err.kind, err.what) == (0, "speed", "leg 5")
+    assert err.value == pytest.approx(1.0, rel=1e-9)  # 1 mm in 1 ms
+    assert "from where the loop holds to t = 0.000 s" in str(err)
+
+
+def test_a_profile_that_does_not_start_at_rest_is_refused(motion_bed):
+    # A bare sine starts at 0 with its full rate: the loop, holding before it, would command a
+    # velocity step (an unbounded acceleration). Its analytic values are within the limits.
+    rig = motion_bed
+    sine = SineProfile({"heave": (0.005, 1.0, 0.0)}, 3.0)
+    traj = sample(rig, sine)
+    assert np.abs(traj.yd_d).max() < rig.workspace.max_leg_speed_m_s
+    assert np.abs(traj.ydd_d).max() < rig.workspace.max_leg_accel_m_s2
+    with pytest.raises(TrajectoryRefused) as info:
+        check_trajectory(rig, traj)
+    assert (info.value.index, info.value.kind) == (1, "acceleration")
+    assert "held before the profile" in str(info.value)
+    assert check_trajectory(rig, sample(rig, Ramped(sine, 1.0))) is None  # ramped, it passes
+
+
+class HeldTo(Profile):
+    """``profile`` (held at its end) over ``duration_s``: a whole number of periods, so that
+    every coarse sample time is also a dense one."""
+
+    def __init__(self, profile, duration_s):
+        self.profile = profile
+        self._duration_s = duration_s
+
+    def _evaluate(self, t):
+        return self.profile.evaluate(t)
+
+
+def interval_maxima(dense, factor, n):
+    """Per coarse interval k (coarse samples k to k + 1) the largest |dense| over it, ends
+    included; the dense sampling is ``factor`` times the coarse one."""
+    a = np.abs(dense)
+    return np.stack([a[factor * k:factor * (k + 1) + 1].max(axis=0) for k in range(n - 1)])
+
+
+@pytest.mark.parametrize("case", ["heave-25mm", "roll-5deg", "paper-angular"])
+def test_commanded_differences_are_bounded_by_the_continuous_profile(motion_bed, case):
+    """The difference check's derivation: a mean speed over a period is at most the largest
+    speed over that period, and a second divided difference at most the largest acceleration
+    over its two periods (it is their hat-weighted mean), the holds either side included. So a
+    profile within the limits everywhere is never refused by it: the limits need no allowance
+    for the discretisation, only for rounding."""
+    rig = motion_bed
+    if case == "paper-angular":
+        profile = Ramped(SineProfile.paper_angular(6.0), 2.0)
+    else:
+        b = HEAVE_25MM if case == "heave-25mm" else ROLL_5DEG
+        profile = MoveProfile(np.zeros(6), b, quintic_min_duration_s(rig, np.zeros(6), b))
+    rate, factor = rig.loop.rate_hz, 20
+    n = len(sample_times(profile.duration_s, rate))
+    held = HeldTo(profile, (n - 1) / rate)
+    coarse = sample(rig, held, rate)
+    dense = sample(rig, held, rate * factor)
+    np.testing.assert_array_equal(coarse.y_d, sample(rig, profile, rate).y_d)
+    np.testing.assert_array_equal(dense.t_s[::factor], coarse.t_s)
+    h = 1.0 / rate
+    v = np.diff(coarse.y_d, axis=0) / h
+    # The dense sampling (h_d = 50 us) sees each interval's largest speed to within
+    # max|y'''| h_d^2 / 8 and its largest acceleration to within max|y''''| h_d^2 / 8: for the
+    # 25 mm heave at its 0.26 s minimum (the sharpest here) |y'''| <= 60 dy / T^3 = 71 m/s^3 and
+    # |y''''| <= 360 dy / T^4 = 1630 m/s^4, so 2.2e-8 m/s and 5.1e-7 m/s^2; rounding adds
+    # 2 delta / h (1.4e-11 m/s) and 4 delta / h^2 (2.7e-8 m/s^2). 1e-7 m/s and 2e-6 m/s^2
+    # cover them with a margin of three or more.
+    assert (np.abs(v) <= interval_maxima(dense.yd_d, factor, n) + 1e-7).all()
+    vp = np.vstack([np.zeros(6), v, np.zeros(6)])  # the holds: at rest before and after
+    acc = (vp[1:] - vp[:-1]) / h  # centred on each coarse sample
+    per_interval = interval_maxima(dense.ydd_d, factor, n)
+    zero = np.zeros((1, 6))  # the holds' acceleration
+    window = np.maximum(np.vstack([zero, per_interval]), np.vstack([per_interval, zero]))
+    assert (np.abs(acc) <= window + 2e-6).all()
+    # and the check passes them (the quintics at their minimum peak 1-2 % below the limits)
+    assert check_trajectory(rig, coarse) is None
+
+
+def test_the_built_in_paper_profiles_still_pass_at_the_loop_rate(motion_bed, prototype):
+    # No false refusals: the paper's angular scenario as stewartctl sim and run build it (and
+    # the prototype's own).
+    for rig, name in ((motion_bed, "paper-angular"), (motion_bed, "paper-translational"),
+                      (prototype, "prototype-angular")):
+        profile = load_scenario(name).build_profile(rig.trajectory.ramp_s)
+        traj = sample(rig, profile, rig.loop.rate_hz)
+        assert check_trajectory(rig, traj) is None, name
+
+
+def test_the_rounding_allowance_covers_the_leg_lengths_rounding(rig):
+    # LEG_ROUNDING_ULPS bounds |fl(y) - y| / (eps max|y|): the float64 leg lengths against the
+    # same formula in long double (80-bit on x86: the comparison's own error is 2^-11 of
+    # float64's). A quarter of the allowance is asserted, so the margin is at least four.
+    from stewartd.geometry import rotation_entries
+
+    poses = sample_reachable(rig, 2000, seed=11)
+    y = kin.inverse_many(rig, poses)
+    if np.finfo(np.longdouble).eps >= EPS:
+        pytest.skip("long double is double here: no reference to compare with")
+    P = poses.astype(np.longdouble)
+    c, sn = np.cos(P[:, 3:]), np.sin(P[:, 3:])
+    R = np.stack(rotation_entries(c[:, 0], sn[:, 0], c[:, 1], sn[:, 1], c[:, 2], sn[:, 2]),
+                 axis=-1).reshape(len(P), 3, 3)
+    solver = rig.solver
+    legs = (R @ solver.platform_m.astype(np.longdouble)
+            + solver._offset.astype(np.longdouble) + P[:, :3, None])
+    exact = np.sqrt((legs * legs).sum(axis=1))
+    assert float(np.abs(y - exact).max()) <= 0.25 * LEG_ROUNDING_ULPS * EPS * float(y.max())
+
+
+# -- the shortest quintic move -----------------------------------------------------------------
+
+
+def test_quintic_peak_constants_by_hand_and_numerically():
+    # The quintic with S(0) = 0, S(1) = 1 and S' = S'' = 0 at both ends, solved for numerically
+    # (not taken from smoothstep), and its peak rate and acceleration per unit travel.
+    basis = [np.polynomial.Polynomial(np.eye(6)[j]) for j in range(6)]
+    ends = ((0, 0, 0.0), (1, 0, 1.0), (0, 1, 0.0), (1, 1, 0.0), (0, 2, 0.0), (1, 2, 0.0))
+    rows = [[p.deriv(order)(x) if order else p(x) for p in basis] for x, order, _ in ends]
+    S = np.polynomial.Polynomial(np.linalg.solve(np.array(rows), [e[2] for e in ends]))
+    np.testing.assert_allclose(S.coef, [0, 0, 0, 10, -15, 6], atol=1e-12)
+    x = np.linspace(0.0, 1.0, 2_000_001)
+    # On a grid of h = 5e-7 the maximum of a peak f is within max|f''| h^2 / 8 of the true one
+    # (|S'''| <= 60, |S''''| <= 360: below 2e-11); 1e-10 relative covers it.
+    assert np.abs(S.deriv(1)(x)).max() == pytest.approx(QUINTIC_PEAK_RATE, rel=1e-10)
+    assert np.abs(S.deriv(2)(x)).max() == pytest.approx(QUINTIC_PEAK_ACCEL, rel=1e-10)
+    # By hand: S'(1/2) = 30 (1/4)(1/4) = 15/8; S''' = 60 (1 - 6 s + 6 s^2) = 0 at
+    # 1/2 -+ sqrt(3)/6, where s (1 - s) = 1/6 and |1 - 2 s| = 1/sqrt(3): |S''| = 10 / sqrt(3).
+    assert QUINTIC_PEAK_RATE == 15 / 8
+    assert QUINTIC_PEAK_ACCEL == pytest.approx(5.773502691896258, rel=1e-15)
+    r = math.sqrt(3) / 6
+    assert S.deriv(3)(0.5 - r) == pytest.approx(0, abs=1e-10)
+    assert S.deriv(2)(0.5 - r) == pytest.approx(10 / math.sqrt(3), rel=1e-12)
+    assert S.deriv(1)(0.5) == pytest.approx(15 / 8, rel=1e-12)
+    # smoothstep is that quintic
+    value, d1, d2 = smoothstep(x[::1000])
+    np.testing.assert_allclose(value, S(x[::1000]), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(d1, S.deriv(1)(x[::1000]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(d2, S.deriv(2)(x[::1000]), rtol=0, atol=1e-11)
+
+
+def test_quintic_minimum_is_the_closed_form_for_a_nearly_straight_leg_path(rig):
+    # 1 mm of heave: the leg path is straight to O(travel / leg length), so the peaks are the
+    # closed form 15/8 dy and 10/sqrt(3) dy (measured within 2e-4 of them on both rigs;
+    # 1e-3 allowed).
+    ws = rig.workspace
+    a, b = np.zeros(6), np.array([0, 0, 0.001, 0, 0, 0])
+    dy = np.abs(kin.inverse(rig, b) - kin.inverse(rig, a))
+    limits = quintic_move_limits(rig, a, b)
+    np.testing.assert_allclose(limits.peak_rate_m, QUINTIC_PEAK_RATE * dy, rtol=1e-3)
+    np.testing.assert_allclose(limits.peak_accel_m, QUINTIC_PEAK_ACCEL * dy, rtol=1e-3)
+    np.testing.assert_allclose(limits.travel_m, dy, rtol=1e-9)
+    closed = max(QUINTIC_PEAK_RATE * dy.max() / ws.max_leg_speed_m_s,
+                 math.sqrt(QUINTIC_PEAK_ACCEL * dy.max() / ws.max_leg_accel_m_s2))
+    assert quintic_min_duration_s(rig, a, b) == pytest.approx(QUINTIC_SAFETY * closed, rel=1e-3)
+    assert limits.limited_by == "acceleration"  # 1 mm: ~40 ms, set by the acceleration
+    # 25 mm of heave is set by the speed (~0.26 s); all six legs tie, the first is named
+    big = quintic_move_limits(rig, a, HEAVE_25MM)
+    dy = np.abs(kin.inverse(rig, HEAVE_25MM) - kin.inverse(rig, a))
+    assert big.limited_by == "speed" and big.leg == 1
+    assert big.duration_s == pytest.approx(
+        QUINTIC_SAFETY * QUINTIC_PEAK_RATE * dy.max() / ws.max_leg_speed_m_s, rel=1e-3)
+
+
+@pytest.mark.parametrize("b", [HEAVE_25MM, ROLL_5DEG, np.array([0.01, 0, 0, 0, 0, 0]),
+                               np.array([0, 0, 0, 0, 0, math.radians(1)])],
+                         ids=["heave-25mm", "roll-5deg", "surge-10mm", "yaw-1deg"])
+def test_quintic_minimum_is_tight(rig, b):
+    # At the exact duration (before the safety factor) the binding leg's continuous peak meets
+    # its limit: sampled at 20 kHz the peak is the limit to within the 401-point grid's
+    # underestimate (< 5e-5, see quintic_move_limits; measured 1e-5) and the 20 kHz
+    # sampling's (< 1e-6); 1e-4 allowed. Neither conservative nor optimistic.
+    ws = rig.workspace
+    limits = quintic_move_limits(rig, np.zeros(6), b)
+    T = float(limits.exact_s.max())
+    traj = sample(rig, MoveProfile(np.zeros(6), b, T), rate_hz=20_000)
+    ratio = max(np.abs(traj.yd_d).max() / ws.max_leg_speed_m_s,
+                np.abs(traj.ydd_d).max() / ws.max_leg_accel_m_s2)
+    assert ratio == pytest.approx(1.0, abs=1e-4)
+    assert limits.duration_s == pytest.approx(QUINTIC_SAFETY * T, rel=1e-15)
+
+
+def test_quintic_minimum_has_a_floor_of_ten_periods(rig):
+    floor = MIN_MOVE_PERIODS / rig.loop.rate_hz
+    assert quintic_min_duration_s(rig, np.zeros(6), np.zeros(6)) == floor
+    tiny = quintic_move_limits(rig, np.zeros(6), [0, 0, 1e-6, 0, 0, 0])
+    assert tiny.duration_s == floor and tiny.limited_by == "periods"
+    with pytest.raises(TrajectoryError, match="finite"):
+        quintic_min_duration_s(rig, np.zeros(6), [0, 0, float("nan"), 0, 0, 0])
+    with pytest.raises(TrajectoryError, match="six"):
+        quintic_min_duration_s(rig, np.zeros(6), [0, 0, 0.01])
+
+
+_REACHABLE: dict = {}
+
+
+def reachable(rig):
+    """64 reachable poses (the legs inside the stroke less the workspace margin), per rig."""
+    key = id(rig)  # (the rig is kept with its poses: the id is not reused)
+    if key not in _REACHABLE:
+        _REACHABLE[key] = (rig, sample_reachable(rig, 64, seed=5,
+                                                 margin_m=rig.workspace.leg_margin_m))
+    return _REACHABLE[key][1]
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(i=st.integers(0, 63), offset=st.integers(1, 63), scale=st.floats(0.02, 0.3))
+def test_moves_at_their_minimum_pass_and_at_half_of_it_are_refused(rig, i, offset, scale):
+    """Reachable pairs of poses, scaled towards neutral so that the straight line between them
+    stays in the workspace: a MoveProfile of 1.01 times the minimum passes check_trajectory at
+    the loop rate, and one of half the minimum is refused (its binding leg would go about
+    twice as fast, or four times as hard, as its limit)."""
+    poses = reachable(rig)
+    a, b = scale * poses[i], scale * poses[(i + offset) % 64]  # two different poses
+    line = a + np.linspace(0.0, 1.0, 101)[:, None] * (b - a)
+    assume(check_poses(rig, line, rig.workspace.leg_margin_m).ok.all())
+    limits = quintic_move_limits(rig, a, b)
+    assume(limits.limited_by != "periods")  # (a move so small that only the floor binds)
+    T = limits.duration_s
+    assert check_trajectory(rig, sample(rig, MoveProfile(a, b, 1.01 * T))) is None
+    with pytest.raises(TrajectoryRefused) as info:
+        check_trajectory(rig, sample(rig, MoveProfile(a, b, 0.5 * T)))
+    assert info.value.kind in ("speed", "acceleration")
