@@ -433,6 +433,28 @@ class DaemonSettings(_Section):
     telemetry_block_cycles: Annotated[int, Field(ge=1, le=1000, strict=True)] = Field(
         default=50, description="cycles per telemetry message (and per recording frame)")
     max_subscribers: Annotated[int, Field(ge=1, le=16, strict=True)] = 4
+    max_clients: Annotated[int, Field(ge=2, le=256, strict=True)] = Field(
+        default=16, description="connections served at once (a quarter, at most 4, kept for users "
+                                "permitted to move); over it a connection may only stop or estop")
+    max_clients_per_uid: Annotated[int, Field(ge=1, le=256, strict=True)] = Field(
+        default=8, description="connections one uid may hold at once")
+    idle_timeout_s: Positive = Field(
+        default=300.0, description="a connection with no request (and no subscription or "
+                                   "answer pending) for this long is closed")
+    frame_timeout_s: Positive = Field(
+        default=2.0, description="a frame must arrive whole within this long of its first byte")
+    lane_timeout_s: Positive = Field(
+        default=1.0, description="a connection over the limits must send its stop or estop "
+                                 "within this long")
+    max_upload_bytes: Annotated[int, Field(ge=1024, le=1 << 30, strict=True)] = Field(
+        default=16 << 20, description="bytes of profile uploads one connection may hold")
+
+    @model_validator(mode="after")
+    def _per_uid_within_total(self):
+        if self.max_clients_per_uid > self.max_clients:
+            _raise_all([f"max_clients_per_uid: {self.max_clients_per_uid} is above max_clients "
+                        f"({self.max_clients})"])
+        return self
 
     @property
     def socket_mode_bits(self) -> int:

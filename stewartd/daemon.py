@@ -193,11 +193,10 @@ def open_server(rig, socket_path: str) -> CommandServer:
 
 
 def _limits(d) -> dict:
-    """CommandServer's connection limits from ``[daemon]`` (defaults where the rig file has
-    none of them)."""
-    names = ("max_clients", "max_clients_per_uid", "idle_timeout_s", "frame_timeout_s",
-             "lane_timeout_s")
-    return {name: getattr(d, name) for name in names if hasattr(d, name)}
+    """CommandServer's connection limits from ``[daemon]``."""
+    return {"max_clients": d.max_clients, "max_clients_per_uid": d.max_clients_per_uid,
+            "idle_timeout_s": d.idle_timeout_s, "frame_timeout_s": d.frame_timeout_s,
+            "lane_timeout_s": d.lane_timeout_s}
 
 
 def _starting(cmd, args, peer):
@@ -206,7 +205,6 @@ def _starting(cmd, args, peer):
 
 #: uploads one connection may hold (files) and their bytes in all
 MAX_UPLOADS_PER_CLIENT = 4
-DEFAULT_MAX_UPLOAD_BYTES = 16 << 20
 
 
 @dataclass
@@ -232,7 +230,7 @@ class Daemon:
         self.server.set_handler(self.handle)
         self.server._on_internal_error = self._internal_error
         self.server._on_disconnect = self._disconnected
-        self.max_upload_bytes = getattr(d, "max_upload_bytes", DEFAULT_MAX_UPLOAD_BYTES)
+        self.max_upload_bytes = d.max_upload_bytes
         self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
         self._stop = False

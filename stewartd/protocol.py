@@ -21,10 +21,24 @@ without an ``"id"`` key, so a client tells it from a reply by that alone.
 A pose is ``[surge_m, sway_m, heave_m, roll_deg, pitch_deg, yaw_deg]``: metres and degrees at
 the edge, as operators give them (STYLE.md, Naming); the daemon converts once.
 
-Error codes: ``bad_frame``, ``frame_too_large`` (the connection is then closed),
-``bad_request`` (the envelope), ``unknown_command``, ``bad_args``, ``permission_denied``,
-``too_many_clients``, ``internal_error``, and whatever a handler refuses with
-(:class:`CommandRefused`).
+Error codes: ``bad_frame``, ``frame_too_large``, ``slow_client``, ``idle_timeout`` (the
+connection is then closed), ``bad_request`` (the envelope, or a request larger than its
+command takes), ``unknown_command``, ``bad_args``, ``permission_denied``, ``too_many_clients``,
+``internal_error`` (never with internal text: the daemon's log has it, under the incident
+number the message gives), and whatever a handler refuses with (:class:`CommandRefused`).
+
+Bounded parsing
+---------------
+Nothing a client sends is trusted before it is bounded. The length prefix is checked first
+(64 KiB from a peer permitted to move the platform, 4 KiB from the others: they have nothing
+bigger to send); then :func:`check_structure` walks the payload's bytes (iteratively, looking at
+no more than ``Limits.max_items`` values whatever the frame's size) and refuses depth over 4,
+a map or array of more than 16 entries, more than 64 values, keys that are not strings, and
+extension types, before msgpack builds a single object; msgpack's own length limits stand
+behind it; then the command's own size (``Command.max_bytes``: 1 KiB for most, the scenario
+text of a ``run`` and the piece of an ``upload`` 49 KiB) and its model. An error message shows
+a field's value only as a short description (:func:`_short`: a scalar cut to 60 characters, a
+container by its size), so that formatting cannot recurse and echoes no more than the field.
 
 The server in the control loop
 ------------------------------
@@ -51,7 +65,23 @@ down its sending side get their remaining replies first, for at most ``_LINGER_S
 
 A client's mistake never propagates out of :meth:`~CommandServer.poll`: a bad frame is refused
 and that connection closed, a bad request is refused, a handler's exception becomes an
-``internal_error`` reply. The server is not thread-safe: call it from the loop's thread only.
+``internal_error`` reply; :meth:`CommandServer._serve` is the request boundary, where any
+exception at all ends as such a reply (and the connection closed) and the daemon goes on. The
+server is not thread-safe: call it from the loop's thread only.
+
+Connections
+-----------
+At most ``max_clients`` connections are served (16), of which the last quarter (at most 4)
+only for peers permitted to move the platform, and at most ``max_clients_per_uid`` (8) for one
+uid. A connection with no request for ``idle_timeout_s`` (and no subscription or answer
+pending) is closed (``idle_timeout``), and one whose frame does not arrive whole within
+``frame_timeout_s`` of its first byte (``slow_client``). A connection over these limits is not
+refused at once: it goes to the *safety lane*, where one ``stop`` or ``estop`` is served (in the
+poll that accepts it, outside the request budget: its frame usually comes with the connect) and
+anything else is refused with ``too_many_clients``; it is closed after its one reply, or after
+``lane_timeout_s``, and the lane holds at most ``max_lane_clients``, the oldest making room for
+a new one. So no number of idle, slow or flooding clients can keep a ``stop`` or ``estop`` from
+any user of the socket from being served.
 
 Permission
 ----------

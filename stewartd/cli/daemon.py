@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             structlog.get_logger("stewartd").info("stale_files_removed", files=removed)
         faults = [parse_sil_fault(f) for f in args.sil_fault]
         loop = build(rig, args.backend, args.seed, faults)
+        structlog.get_logger("stewartd").info("board_opened", backend=args.backend,
+                                              lock=f"{args.socket}.lock")
         config_text = read_rig_text(args.config)
         if args.clock == "realtime":
             # plans (tens to hundreds of ms each) are made in a child process, off the loop

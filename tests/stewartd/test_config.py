@@ -234,6 +234,13 @@ BAD_CASES = [
                  "loop.rt_priority", None, False, id="rt-priority-too-high"),
     pytest.param(lambda d: _set(d, "daemon.telemetry_block_cycles", 0),
                  "daemon.telemetry_block_cycles", None, False, id="zero-telemetry-block"),
+    pytest.param(lambda d: _set(d, "daemon.max_clients_per_uid", 20),
+                 "daemon.max_clients_per_uid", "above max_clients (16)", False,
+                 id="per-uid-above-total"),
+    pytest.param(lambda d: _set(d, "daemon.idle_timeout_s", 0.0),
+                 "daemon.idle_timeout_s", None, False, id="zero-idle-timeout"),
+    pytest.param(lambda d: _set(d, "daemon.max_clients", 1),
+                 "daemon.max_clients", None, False, id="one-client"),
 ]
 
 
@@ -242,6 +249,10 @@ def test_daemon_section_is_optional_with_safe_defaults(tmp_path):
     del data["daemon"]
     rig = parse_rig(data, "test")
     assert rig.daemon.socket_mode_bits == 0o660 and rig.daemon.permitted_users == ()
+    # the connection limits default to what both rig files state
+    for key in ("max_clients", "max_clients_per_uid", "idle_timeout_s", "frame_timeout_s",
+                "lane_timeout_s", "max_upload_bytes"):
+        assert getattr(rig.daemon, key) == getattr(load_rig(MOTION_BED).daemon, key), key
     assert load_rig(MOTION_BED).daemon.socket_mode_bits == 0o660
 
 
