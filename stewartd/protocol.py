@@ -47,7 +47,8 @@ it blocks: the sockets are non-blocking, readiness comes from a zero-timeout ``s
 work of one poll is bounded:
 
 - accepting: at most ``_ACCEPTS_PER_POLL`` connections;
-- reading: one ``recv`` of at most ``io_chunk_bytes`` per client, and none for a client that
+- reading: one ``recv`` of at most ``io_chunk_bytes`` per client, at most 256 KiB in all
+  (starting with a different client each poll), and none for a client that
   already holds a full frame's worth of undispatched bytes (so a client that floods requests
   is held back by the kernel's socket buffer, not by our memory);
 - dispatching: at most ``max_requests_per_poll`` requests in all, taken round-robin over the
@@ -79,7 +80,8 @@ pending) is closed (``idle_timeout``), and one whose frame does not arrive whole
 refused at once: it goes to the *safety lane*, where one ``stop`` or ``estop`` is served (in the
 poll that accepts it, outside the request budget: its frame usually comes with the connect) and
 anything else is refused with ``too_many_clients``; it is closed after its one reply, or after
-``lane_timeout_s``, and the lane holds at most ``max_lane_clients``, the oldest making room for
+``lane_timeout_s`` (an id-less ``too_many_clients`` says so, after the reply), and the lane
+holds at most ``max_lane_clients``, the oldest making room for
 a new one. So no number of idle, slow or flooding clients can keep a ``stop`` or ``estop`` from
 any user of the socket from being served.
 
@@ -718,6 +720,7 @@ _ACCEPTS_PER_POLL = 8
 _BACKLOG = 64
 _LINGER_S = 1.0  # a connection being closed gets this long to take its last replies
 _EXPIRY_EVERY_S = 0.05  # how often the connection timeouts are looked at
+_READ_BYTES_PER_POLL = 256 * 1024  # bytes received in one poll, over all clients
 _SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59 if sys.platform.startswith("linux") else None)
 _SUN_PATH_MAX = 107  # sizeof(sockaddr_un.sun_path) - 1 on Linux
 #: what a connection in the safety lane may send: one small stop or estop
@@ -1040,7 +1043,12 @@ class CommandServer:
                     readable.extend(self._accept(stats, start))  # a new client may have sent already
                 else:
                     readable.append(key.data)
+            if len(readable) > 1:  # the read budget goes round the clients
+                k = self._rotation % len(readable)
+                readable = readable[k:] + readable[:k]
             for client in readable:
+                if stats.bytes_in >= _READ_BYTES_PER_POLL:
+                    break  # the rest stays readable for the next poll
                 if not client.dead:
                     self._read(client, stats, start)
             self._dispatch(deadline, stats)
@@ -1184,8 +1192,8 @@ class CommandServer:
                 self._refuse_stream(client, "bad_frame", str(err), stats)
                 return False
             if obj is None:
-                if client.eof:  # all it sent is answered (a partial frame is discarded)
-                    self._start_closing(client, "disconnected")
+                if client.eof and not client.deferred:  # all it sent is answered (a partial
+                    self._start_closing(client, "disconnected")  # frame is discarded)
                 return False
             now = time.perf_counter()
             client.last_active = now
@@ -1193,6 +1201,10 @@ class CommandServer:
             stats.requests += 1
             if client.lane:
                 self._enqueue(client, self._answer_lane(client, obj, stats), stats)
+                # and why nothing more is read: the connection was over the limits
+                self._enqueue(client, encode_frame(error_reply(
+                    None, "too_many_clients", f"{client.why}: this connection was served one "
+                    "stop or estop and is closed")), stats)
                 self._start_closing(client, "dropped")
                 return False
             self._enqueue(client, self._answer(client, obj, stats), stats)

@@ -90,14 +90,17 @@ def test_2_bad_frames_do_not_grow_the_daemon(engaged):
     proc, sock, _ = engaged
     bad = [frame(b"\xc1"), frame(b"\x91" * 200 + b"\xc0"), struct.pack(">I", 1 << 31),
            frame(msgpack.packb({"id": 1, "cmd": "status", "args": {"nope": 1}}))]
+    # what follows a bad frame in the same send is in the decoder's buffer when it fails (the
+    # old decoder's stored traceback kept it, and the decoder, alive)
+    tail = b"\x00" * 48_000
     for data in bad * 25:  # warm-up: first-use caches are not a leak
-        exchange(sock, data)
+        exchange(sock, data + tail)
     before = rss_kb(proc.pid)
     for i in range(2000):
-        replies = exchange(sock, bad[i % len(bad)])
+        replies = exchange(sock, bad[i % len(bad)] + tail)
         assert replies and replies[0]["ok"] is False
     grown_mb = (rss_kb(proc.pid) - before) / 1024
-    # 2 000 connections at the old 60 KB each would be 117 MB; allocator noise is a few MB
+    # 2 000 connections at the old ~50 KB each would be ~100 MB; allocator noise is a few MB
     assert grown_mb < 8, f"RSS grew {grown_mb:.1f} MB over 2000 bad-frame connections"
     assert proc.poll() is None
 
@@ -252,10 +255,57 @@ def test_9_a_second_daemon_stops_before_its_board_and_stale_files_go(engaged, tm
     assert status(sock)["state"] == "ENGAGED"  # and the first daemon's socket is still its own
 
 
-def test_stats_reset_is_logged_and_allowed_to_root(engaged):
-    _, sock, _ = engaged
-    p = ctl(sock, "stats", "--reset")
-    assert p.returncode == 0, p.stderr
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to run a client as another user")
+def test_9b_stats_reset_needs_the_motion_permission():
+    """``stats --reset`` wiped the missed-deadline record for any socket user; now a user who
+    may read the statistics (on a 0666 socket) may not reset them. The client runs as nobody,
+    a real foreign uid, through SO_PEERCRED."""
+    import tempfile
+
+    directory = tempfile.mkdtemp(prefix="stewartd-test-")
+    os.chmod(directory, 0o711)  # nobody may reach the socket, not list the folder
+    text = (REPO_ROOT / "config" / "prototype.toml").read_text().replace(
+        'socket_mode = "0660"', 'socket_mode = "0666"')
+    config = os.path.join(directory, "open.toml")
+    with open(config, "w") as fh:
+        fh.write(text)
+    sock = os.path.join(directory, "s.sock")
+    proc = start(sock, "--clock", "lockstep", config=config)
+    try:
+        wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        # a forked child becomes nobody (an exec would need the interpreter under /root)
+        read_end, write_end = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: no pytest, no exceptions out of here
+            out = {}
+            try:
+                from stewartd.protocol import call
+
+                os.setgroups([])
+                os.setgid(65534)
+                os.setuid(65534)
+                for name, args in (("read", None), ("reset", {"reset": True})):
+                    try:
+                        out[name] = sorted(call(sock, "stats", args, timeout_s=10.0))
+                    except Exception as exc:  # noqa: BLE001
+                        out[name] = f"{type(exc).__name__}: {exc}"
+                os.write(write_end, json.dumps(out).encode())
+            finally:
+                os._exit(0)
+        os.close(write_end)
+        os.waitpid(pid, 0)
+        out = json.loads(os.read(read_end, 1 << 16))
+        os.close(read_end)
+        assert "missed_deadlines" in out["read"], out
+        assert out["reset"].startswith("DaemonPermissionDenied"), out
+        assert "stats --reset" in out["reset"] and "uid 65534" in out["reset"]
+        assert ctl(sock, "stats", "--reset").returncode == 0  # root may
+    finally:
+        proc.kill()
+        proc.wait(10)
+        import shutil
+
+        shutil.rmtree(directory, ignore_errors=True)
 
 
 def test_3_realtime_costly_requests_cost_the_loop_nothing(tmp_path):

@@ -767,3 +767,59 @@ def test_connect_permission_error_is_daemon_permission_denied(path, monkeypatch)
     with pytest.raises(DaemonPermissionDenied) as info:
         call(path, "status")
     assert isinstance(info.value, PermissionError) and path in str(info.value)
+
+
+def test_a_half_closed_client_gets_its_deferred_answer(path):
+    """Fuzzing finding: a client that sent a planned command and shut down its sending side got
+    EOF instead of the answer (the connection was closed before the plan came back)."""
+    from stewartd.protocol import Deferred
+
+    pending = []
+
+    def handler(cmd, args, peer):
+        d = Deferred()
+        pending.append(d)
+        return d
+
+    with CommandServer(path, handler) as server, connect(path) as sock:
+        sock.sendall(request(5, "engage"))
+        sock.shutdown(socket.SHUT_WR)
+        poll_until(server, lambda st: pending)
+        for _ in range(20):  # the plan takes a while; the connection stays
+            server.poll(0.002)
+        assert server.is_connected(pending[0].client_id)
+        server.complete(pending[0], {"state": "ENGAGING"})
+        for _ in range(20):
+            server.poll(0.002)
+        replies, closed = read_frames(sock)  # and then closed: all it asked is answered
+        assert replies == [{"id": 5, "ok": True, "result": {"state": "ENGAGING"}}] and closed
+
+
+def test_the_safety_lane_serves_one_stop_and_says_why_it_closes(path):
+    """Over the limits: a stop is served, a status refused, and each connection then gets an
+    id-less too_many_clients saying why nothing more is read (fuzzing finding: pipelined
+    requests after the lane's reply were dropped without a word)."""
+    served = []
+    with CommandServer(path, lambda cmd, args, peer: served.append(cmd) or {},
+                       max_clients=2, max_clients_per_uid=2) as server:
+        held = [connect(path), connect(path)]
+        poll_until(server, lambda st: sum(s.accepted for s in st) == 2)
+        with connect(path) as lane:
+            lane.sendall(request(1, "stop") + request(2, "status"))
+            poll_until(server, lambda st: served)
+            for _ in range(5):
+                server.poll(0.002)
+            replies, closed = read_frames(lane)
+        assert served == ["stop"] and closed
+        assert replies[0] == {"id": 1, "ok": True, "result": {}}
+        assert replies[1]["id"] is None and replies[1]["error"]["code"] == "too_many_clients"
+        assert len(replies) == 2  # the status after it was not read
+        with connect(path) as lane:
+            lane.sendall(request(3, "status"))
+            for _ in range(10):
+                server.poll(0.002)
+            replies, closed = read_frames(lane)
+        assert closed and replies[0]["id"] == 3 and replies[0]["error"]["code"] == "too_many_clients"
+        assert "at most 2 connections" in replies[0]["error"]["message"]
+        for s in held:
+            s.close()
