@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import structlog
 
+from stewartd import shm
 from stewartd.loop import STATE_CODES, ControlLoop, State
 from stewartd.loop import CommandRefused as LoopRefused
 from stewartd.protocol import CommandRefused, CommandServer, Deferred, ServerSetupError
@@ -45,6 +46,7 @@ log = structlog.get_logger("stewartd")
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
+_RELEASE_GUARD_NS = 400_000  # a release step only with this much of the period left
 
 
 class _Timespec(ctypes.Structure):
@@ -232,6 +234,8 @@ class Daemon:
         self.server._on_disconnect = self._disconnected
         self.max_upload_bytes = d.max_upload_bytes
         self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
+        #: releases large mappings (plans, run records) a bounded piece a cycle, in the slack
+        self.releaser = getattr(loop.planner, "releaser", None) or shm.Releaser()
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
         self._stop = False
         self._ready_sent = False
@@ -270,8 +274,6 @@ class Daemon:
     def _upload(self, args, peer) -> dict:
         """A piece of a file for a later ``run`` on this connection, kept in a spool file of the
         daemon's own (in shared memory, beside the plans)."""
-        from stewartd.planner import _shm_dir
-
         mine = self._uploads.setdefault(peer.client_id, {})
         up = mine.get(args.name)
         if up is None:
@@ -281,10 +283,8 @@ class Daemon:
             if args.offset != 0:
                 raise CommandRefused("bad_args", f"a new upload starts at offset 0, not {args.offset}",
                                      "args.offset")
-            import tempfile
-
-            fd, path = tempfile.mkstemp(prefix=f"stewartd-{os.getpid()}-upload-", suffix=".bin",
-                                        dir=_shm_dir())
+            path = shm.new_path("upload", suffix=".bin")
+            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
             up = mine[args.name] = _Upload(path, fd)
         if up.final:
             raise CommandRefused("rejected", f"upload {args.name[:60]!r} is complete already",
@@ -475,15 +475,17 @@ class Daemon:
 
         traj = self.loop.trajectory
         n = len(traj)
-        path, table = run_record(n)
-        self._run = {**run, "k": 0, "n": n, "t": traj.t_s, "path": path, "table": table,
-                     "summary": None}
+        path, rec = run_record(n)
+        self._run = {**run, "k": 0, "n": n, "t": traj.t_s, "path": path, "rec": rec,
+                     "table": rec.array, "summary": None, "releasing": False}
         self.last_run = None
         log.info("run_started", scenario=run["name"], duration_s=run["duration_s"],
                  design=self.loop.controller.design.summary()["region"] if self.loop.controller.design else None)
 
     def _record_run(self) -> None:
         r = self._run
+        if r["releasing"]:  # the record is being unmapped, a piece a cycle
+            return
         if r["summary"] is not None:  # finished: waiting for the planner's summary
             try:
                 got = self.loop.planner.poll_summary()
@@ -503,13 +505,22 @@ class Daemon:
             row[7:13] = self.loop.pose_meas
             r["k"] = k + 1
         if r["k"] >= r["n"] or not self.loop.busy:
-            r["table"].flush()
-            r["table"] = None  # unmapped; the planner reads the file
-            try:
-                r["summary"] = self.loop.planner.summarise(r["path"], r["k"], r["name"], r["excited_axes"],
-                                                           r["duration_s"], r["k"] >= r["n"])
-            except ValueError as err:
-                self.last_run = {"scenario": r["name"], "axes": {}, "note": str(err)}
+            # Unmapping a record of tens of MB of locked pages in one go cost 5-8 ms in the
+            # cycle (and the plan's 178 MB, 40-65 ms): the releaser does it a piece a cycle, and
+            # the summary is asked for once it is closed here (so that the planning process,
+            # not this one, frees the file's pages when it is done with it)
+            r["table"] = r["t"] = None
+            r["releasing"] = True
+            self.releaser.add(r.pop("rec"), on_closed=lambda _m, r=r: self._ask_summary(r))
+
+    def _ask_summary(self, r: dict) -> None:
+        r["releasing"] = False
+        try:
+            r["summary"] = self.loop.planner.summarise(r["path"], r["k"], r["name"], r["excited_axes"],
+                                                       r["duration_s"], r["k"] >= r["n"])
+        except ValueError as err:
+            self.last_run = {"scenario": r["name"], "axes": {}, "note": str(err)}
+            if self._run is r:
                 self._run = None
 
     def request_stop(self, *_):
@@ -614,6 +625,8 @@ class Daemon:
                     board.advance(self.period_s)
                     self.server.poll(0.0002)
                     self._after_cycle()
+                    if len(self.releaser):
+                        self.releaser.step(shm.DEFAULT_STEP_BYTES)
                     st = self.stats  # a stats reset replaces it
                     continue
                 next_ns += period_ns
@@ -624,6 +637,9 @@ class Daemon:
                 if hasattr(board, "advance"):
                     board.advance(self.period_s)  # the simulated rig runs in real time too
                 self._after_cycle()
+                # one bounded piece of a large release (p99 ~150 us) when the slack allows it
+                if len(self.releaser) and time.monotonic_ns() < next_ns - _RELEASE_GUARD_NS:
+                    self.releaser.step(shm.DEFAULT_STEP_BYTES)
                 st = self.stats  # a stats reset replaces it
                 now = time.monotonic_ns()
                 if now > next_ns:
@@ -639,10 +655,22 @@ class Daemon:
             gc.enable()
             self.loop.planner.close()
             if self._run is not None:  # a run cut short by the exit: its record goes too
+                rec = self._run.pop("rec", None)
+                self._run["table"] = self._run["t"] = None
+                if rec is not None:
+                    rec.close()
                 try:
                     os.unlink(self._run["path"])
                 except (OSError, KeyError):
                     pass
+            self.releaser.close()  # what is left, at once: the loop has stopped
+            for uploads in self._uploads.values():
+                for up in uploads.values():
+                    os.close(up.fd)
+                    try:
+                        os.unlink(up.path)
+                    except OSError:
+                        pass
             self.server.close()
             board.close()
             log.info("loop_stopped", state=self.loop.state.value, **self.stats.as_dict())

@@ -24,12 +24,12 @@ of thousands of samples: 30-40 ms): the daemon records the run into a file in sh
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from stewartd import shm
 from stewartd.errors import StewartdError
 from stewartd.trajectory import LegTrajectory, Profile, check_trajectory, sample
 
@@ -48,11 +48,11 @@ class PlanRefused(StewartdError, ValueError):
 
 def run_record(n: int):
     """A run's record (t, pose_cmd, pose_meas: ``(n, 13)``) in shared memory, for the daemon to
-    fill a row a cycle and the planning process to summarise. Creating it maps the file and
-    touches nothing (no megabytes allocated in a cycle); returns ``(path, array)``."""
-    fd, path = tempfile.mkstemp(prefix="stewartd-run-", suffix=".npy", dir=_shm_dir())
-    os.close(fd)
-    return path, np.lib.format.open_memmap(path, mode="w+", dtype=np.float64, shape=(n, 13))
+    fill a row a cycle and the planning process to summarise. Creating it maps a sparse file
+    and touches nothing (no megabytes allocated in a cycle); returns ``(path, MappedArray)``
+    (the table is its ``array``; release it with a :class:`stewartd.shm.Releaser`)."""
+    rec = shm.MappedArray.create(shm.new_path("run"), (n, 13))
+    return rec.path, rec
 
 
 def summarise_record(path: str, k: int, name: str, excited_axes: dict, end_s: float,
@@ -267,8 +267,7 @@ class InlinePlanner:
 # The planning process
 
 
-def _shm_dir() -> str:
-    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
+_shm_dir = shm.shm_dir
 
 
 def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (runs in the child)
@@ -320,8 +319,8 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
                 table[:, 0] = traj.t_s
                 for j, name in enumerate(_FIELDS[1:]):
                     table[:, 1 + 6 * j:7 + 6 * j] = getattr(traj, name)
-                fd, path = tempfile.mkstemp(prefix="stewartd-plan-", suffix=".npy", dir=_shm_dir())
-                with os.fdopen(fd, "wb") as fh:
+                path = shm.new_path("plan")  # this process's pid: stale once it is gone
+                with open(path, "wb") as fh:
                     np.save(fh, table)
         except Exception as err:  # noqa: BLE001 (out of memory, a full /dev/shm: an answer, not a death)
             if path is not None:
@@ -333,11 +332,16 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
         conn.send(("plan", ticket, path, design, error, info))
 
 
-def _mapped_trajectory(path: str) -> LegTrajectory:
-    table = np.load(path, mmap_mode="r")
-    os.unlink(path)  # the mapping stays valid; nothing is left behind
-    cols = [table[:, 0]] + [table[:, 1 + 6 * j:7 + 6 * j] for j in range(6)]
-    return LegTrajectory(*cols)
+def _mapped_trajectory(path: str, releaser: "shm.Releaser", on_closed) -> LegTrajectory:
+    """The plan, mapped (no copy). When the loop drops it, its mapping is released a piece a
+    cycle (:class:`stewartd.shm.Releaser`: unmapping 178 MB of locked pages at once, and
+    freeing them, cost 40-65 ms in one cycle), then ``on_closed`` hands the file back."""
+    m = shm.MappedArray(path)
+    t = m.array
+    traj = LegTrajectory(t[:, 0], *(t[:, 1 + 6 * j:7 + 6 * j] for j in range(6)))
+    del t
+    releaser.release_when_dropped(traj, m, on_closed=on_closed)
+    return traj
 
 
 class ProcessPlanner:
@@ -346,8 +350,12 @@ class ProcessPlanner:
 
     inline = False
 
-    def __init__(self, config_text: str, source: str = "<daemon config>"):
+    def __init__(self, config_text: str, source: str = "<daemon config>",
+                 releaser: "shm.Releaser | None" = None):
         import multiprocessing as mp
+
+        #: releases the mapped plans a piece a cycle (the daemon steps it in its slack)
+        self.releaser = releaser if releaser is not None else shm.Releaser()
 
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
@@ -382,6 +390,18 @@ class ProcessPlanner:
     def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
         return self._send(lambda t: ("plan", t, profile, internal, design_for))
 
+    def _hand_back(self, mapped) -> None:
+        """A plan's mapping is closed here: the child unlinks the file, so that freeing its
+        pages (tens of ms for a long plan) happens there, not in the loop. If the child is gone,
+        the file is freed here, a piece a cycle."""
+        try:
+            self._conn.send(("discard", (mapped.path,)))
+        except (OSError, ValueError):
+            try:
+                self.releaser.add(shm.MappedArray(mapped.path), discard=True)
+            except OSError:
+                pass
+
     def discard(self, paths) -> None:
         """Remove files the loop no longer needs (uploads nobody ran), in the child: freeing a
         file of megabytes takes a while."""
@@ -411,7 +431,7 @@ class ProcessPlanner:
         if not self._plans:
             return None
         ticket, path, design, error, info = self._plans.pop(0)
-        traj = _mapped_trajectory(path) if path is not None else None
+        traj = _mapped_trajectory(path, self.releaser, self._hand_back) if path is not None else None
         return PlanResult(ticket, traj, design, error, info)
 
     def poll_summary(self) -> tuple[int, dict] | None:

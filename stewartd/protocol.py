@@ -102,6 +102,7 @@ import errno
 import grp
 import math
 import os
+import select
 import selectors
 import socket
 import stat
@@ -797,6 +798,14 @@ def _peer_credentials(sock: socket.socket, client_id: int) -> Peer:
     return Peer(client_id, pid=pid, uid=uid, gid=gid, groups=groups)
 
 
+def _peer_gone(sock: socket.socket) -> bool:
+    """Whether the peer closed the connection (POLLHUP), rather than only shutting down its
+    sending side (then it still reads: POLLIN at EOF, no POLLHUP)."""
+    p = select.poll()
+    p.register(sock, select.POLLOUT)
+    return any(ev & (select.POLLHUP | select.POLLERR) for _fd, ev in p.poll(0))
+
+
 def _listening(path: str) -> bool:
     """Whether a process accepts connections on the socket at ``path`` (a short, blocking
     connect: only at construction, never in the loop)."""
@@ -1192,8 +1201,11 @@ class CommandServer:
                 self._refuse_stream(client, "bad_frame", str(err), stats)
                 return False
             if obj is None:
-                if client.eof and not client.deferred:  # all it sent is answered (a partial
-                    self._start_closing(client, "disconnected")  # frame is discarded)
+                # all it sent is answered (a partial frame is discarded); a client that only
+                # shut down its sending side still gets the answers to come, one that closed
+                # the connection does not (a planned move is then not started for nobody)
+                if client.eof and (not client.deferred or _peer_gone(client.sock)):
+                    self._start_closing(client, "disconnected")
                 return False
             now = time.perf_counter()
             client.last_active = now
@@ -1303,7 +1315,9 @@ class CommandServer:
                 if now >= client.deadline:
                     self._refuse_lane(client, "too_many_clients", client.why, stats)
                 continue
-            if now - client.partial_since > self.frame_timeout_s:
+            if client.eof and client.deferred and _peer_gone(client.sock):
+                self._start_closing(client, "disconnected")  # it left while it waited
+            elif now - client.partial_since > self.frame_timeout_s:
                 stats.timeouts += 1
                 self._refuse_stream(client, "slow_client", f"a frame must arrive whole within "
                                     f"{self.frame_timeout_s:g} s", stats)
@@ -1422,6 +1436,7 @@ class Connection:
         self._replies: dict[int, dict] = {}
         self._outstanding: set[int] = set()
         self._pushes: deque[dict] = deque()
+        self._connection_error: Mapping | None = None  # an id-less error: the daemon closes
         self._next_id = 1
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self._sock.settimeout(timeout_s)
@@ -1474,6 +1489,8 @@ class Connection:
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         try:
             while request_id not in self._replies:
+                if self._connection_error is not None:
+                    _raise_for(self._connection_error)
                 self._receive(deadline, f"a reply to request {request_id}")
         finally:
             self._outstanding.discard(request_id)
@@ -1495,6 +1512,8 @@ class Connection:
         comes within the timeout."""
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         while not self._pushes:
+            if self._connection_error is not None:
+                _raise_for(self._connection_error)
             self._receive(deadline, "a pushed message")
         return self._pushes.popleft()
 
@@ -1520,6 +1539,8 @@ class Connection:
         except OSError as err:
             raise DaemonDisconnected(f"stewartd closed the connection ({err})") from None
         if not data:
+            if self._connection_error is not None:  # and it said why
+                _raise_for(self._connection_error)
             raise DaemonDisconnected("stewartd closed the connection")
         self._sort(data)
 
@@ -1534,9 +1555,10 @@ class Connection:
                 continue
             request_id = message["id"]
             if request_id is None:
-                # about the connection, not a request
+                # about the connection, not a request: raised by wait() unless the reply it
+                # waits for came first (the safety lane answers a stop, then says it closes)
                 error = message.get("error")
-                _raise_for(error if isinstance(error, Mapping) else {"code": "bad_reply"})
+                self._connection_error = error if isinstance(error, Mapping) else {"code": "bad_reply"}
             elif type(request_id) is int and request_id in self._outstanding:
                 self._replies[request_id] = message
             # else: the late reply to a request whose wait timed out
@@ -1549,6 +1571,8 @@ class Connection:
                 self._sort(data)
         except OSError:
             pass
+        if self._connection_error is not None:
+            _raise_for(self._connection_error)
 
 
 def call(path: str | os.PathLike, cmd: str, args: Mapping | BaseModel | None = None,

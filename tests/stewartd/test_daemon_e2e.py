@@ -317,9 +317,11 @@ def test_realtime_moves_are_planned_off_the_loop_and_answered_with_the_plan(tmp_
     proc = engaged_realtime_prototype(sock)
     try:
         # the pose is inside the axis limits but the move is too quick for the legs (0.15 m in
-        # 0.3 s): refused by the trajectory check in the planning process, answered as a refusal
+        # 0.3 s): refused by the move check in the planning process (with the minimum
+        # duration), answered as a refusal
         p = ctl(sock, "move", "0", "0", "0.15", "0", "0", "0", "--duration", "0.3")
-        assert p.returncode == 1 and "profile refused at t =" in p.stderr, p.stderr
+        assert p.returncode == 1 and "too short for this move" in p.stderr, p.stderr
+        assert "needs at least" in p.stderr
         assert "acceleration" in p.stderr or "speed" in p.stderr
         st = status(sock)
         assert st["state"] == "ENGAGED" and not st["busy"] and abs(st["pose"][2]) < 0.003

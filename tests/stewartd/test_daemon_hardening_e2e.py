@@ -156,8 +156,9 @@ def test_4_idle_and_slow_connections_cannot_lock_out_estop(tmp_path):
         p = ctl(sock, "estop", timeout=30)
         assert p.returncode == 0, p.stderr
         took = time.monotonic() - t0
-        assert status(sock)["state"] == "ESTOP"
-        # the idle ones are closed by the idle timeout (1 s here), naming it
+        # the idle ones are closed by the idle timeout (1 s here), naming it; until then the
+        # socket is still full for this uid (a status would be refused: only stop and estop
+        # pass over the limits)
         time.sleep(2.0)
         codes = set()
         for s in held[:8]:
@@ -170,6 +171,7 @@ def test_4_idle_and_slow_connections_cannot_lock_out_estop(tmp_path):
                 pass
             codes |= {m["error"]["code"] for m in FrameDecoder(1 << 20).feed(data) if not m.get("ok")}
         assert codes & {"idle_timeout", "too_many_clients"}, codes
+        assert status(sock)["state"] == "ESTOP"  # the estop was done, and the socket is free
         print(f"estop answered in {took:.2f} s with the socket saturated")
     finally:
         for s in held:

@@ -95,15 +95,16 @@ def test_run_summaries_are_made_by_the_process(process_planner):
     from stewartd.planner import run_record
 
     n = 20001
-    path, table = run_record(n)
+    path, rec = run_record(n)
+    table = rec.array
     t = np.arange(n) * 1e-3
     w = 2 * np.pi * 0.2
     table[:, 0] = t
     table[:, 1:13] = 0.0
     table[:, 4] = 0.05 * np.sin(w * t)  # roll command (rad)
     table[:, 10] = 0.9 * 0.05 * np.sin(w * t - np.radians(10))
-    table.flush()
     del table
+    rec.close()  # the daemon closes its mapping before it asks
     ticket = process_planner.summarise(path, n, "hand", {"roll": [0.2]}, 20.0, True)
     got = None
     for _ in range(600):
