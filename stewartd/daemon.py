@@ -38,7 +38,7 @@ import structlog
 from stewartd import shm
 from stewartd.loop import STATE_CODES, ControlLoop, State
 from stewartd.loop import CommandRefused as LoopRefused
-from stewartd.protocol import CommandRefused, CommandServer, Deferred, ServerSetupError
+from stewartd.protocol import CommandRefused, CommandServer, Deferred
 from stewartd.supervisor import FAULT_CODES, CommandRejected
 from stewartd.telemetry import FIELDS, TelemetryTap, TelemetryValueError, make_header, stream_rows
 
