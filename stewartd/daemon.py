@@ -47,6 +47,8 @@ log = structlog.get_logger("stewartd")
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 _RELEASE_GUARD_NS = 400_000  # a release step only with this much of the period left
+_SERVE_BUDGET_S = 0.00015  # the most one cycle gives the socket (a request costs 30-250 us)
+_SERVE_SHARE = 0.25  # and at most this share of what is left of the period
 
 
 class _Timespec(ctypes.Structure):
@@ -114,6 +116,8 @@ class Histogram:
 class LoopStats:
     compute: Histogram
     lateness: Histogram
+    #: the socket's share of a period (CommandServer.poll, all clients): what clients cost
+    serve: Histogram = None  # type: ignore[assignment]
     missed_deadlines: int = 0
     streak: int = 0
     longest_streak: int = 0
@@ -125,7 +129,13 @@ class LoopStats:
                 "compute_p50_s": self.compute.percentile(50), "compute_p99_s": self.compute.percentile(99),
                 "compute_max_s": self.compute.max,
                 "lateness_p50_s": self.lateness.percentile(50), "lateness_p99_s": self.lateness.percentile(99),
-                "lateness_max_s": self.lateness.max}
+                "lateness_max_s": self.lateness.max,
+                "serve_p50_s": self.serve.percentile(50), "serve_p99_s": self.serve.percentile(99),
+                "serve_max_s": self.serve.max}
+
+    def __post_init__(self):
+        if self.serve is None:
+            self.serve = Histogram()
 
 
 _dma_latency_fd: int | None = None
@@ -152,6 +162,17 @@ def try_realtime(priority: int, cpu: int | None) -> dict:
             got["mlockall"] = f"refused ({os.strerror(ctypes.get_errno())})"
     except AttributeError:
         got["mlockall"] = "unavailable"
+    # glibc malloc: never give memory back to the kernel and never serve a large block by its
+    # own mmap. Under mlockall every page the heap gains is faulted, zeroed and locked, and
+    # every page it returns is unlocked and freed, inside whichever cycle allocates or frees
+    # (a 48 KB request, a status reply): a freed block now stays in the heap for the next one
+    # (the realtime wiki's "memory for real-time applications"; M_TRIM_THRESHOLD -1,
+    # M_MMAP_MAX -4)
+    try:
+        ok = _libc.mallopt(-1, 1 << 30) == 1 and _libc.mallopt(-4, 0) == 1
+        got["malloc"] = "no trim, no mmap" if ok else "mallopt refused"
+    except AttributeError:
+        got["malloc"] = "not glibc"
     # PM QoS: no deep C-state while the daemon runs (what cyclictest does too): waking from
     # one costs the cycle tens of microseconds and slows the first microseconds after it.
     # The request holds while the file stays open (for the life of the process).
@@ -632,8 +653,8 @@ class Daemon:
                 next_ns += period_ns
                 now = time.monotonic_ns()
                 slack = (next_ns - now) / 1e9
-                if slack > 0.0002:
-                    self.server.poll(min(0.5 * slack, 0.0003))
+                if slack > 0.0002:  # the socket gets a share of the slack, never all of it
+                    st.serve.add(self.server.poll(min(_SERVE_SHARE * slack, _SERVE_BUDGET_S)).elapsed_s)
                 if hasattr(board, "advance"):
                     board.advance(self.period_s)  # the simulated rig runs in real time too
                 self._after_cycle()

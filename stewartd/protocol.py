@@ -722,6 +722,7 @@ _BACKLOG = 64
 _LINGER_S = 1.0  # a connection being closed gets this long to take its last replies
 _EXPIRY_EVERY_S = 0.05  # how often the connection timeouts are looked at
 _READ_BYTES_PER_POLL = 256 * 1024  # bytes received in one poll, over all clients
+_WRITE_BYTES_PER_POLL = 256 * 1024  # bytes sent in one poll, over all clients
 _SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59 if sys.platform.startswith("linux") else None)
 _SUN_PATH_MAX = 107  # sizeof(sockaddr_un.sun_path) - 1 on Linux
 #: what a connection in the safety lane may send: one small stop or estop
@@ -1036,40 +1037,59 @@ class CommandServer:
         return not client.dead
 
     def poll(self, budget_s: float) -> PollStats:
-        """Accept, read, dispatch and write, never blocking, and dispatch nothing once
-        ``budget_s`` has passed since the call. Returns what it did. Nothing a client sends
-        makes it raise (a failure inside is logged through ``on_internal_error``)."""
+        """Accept, read, dispatch and write, never blocking, within ``budget_s`` (each phase
+        stops when the budget is used, after at least one accept, one read, one request and
+        one write, so that the socket always moves on; the overrun is at most one of each).
+        Returns what it did. Nothing a client sends makes it raise (a failure inside is logged
+        through ``on_internal_error``)."""
         if self._closed:
             raise ServerClosedError("the command server is closed")
-        start = time.perf_counter()
+        clock = time.perf_counter
+        start = clock()
         deadline = start + budget_s
         stats, self._carry = self._carry, PollStats()
         try:
             events = self._selector.select(0)
             readable = []
+            listener_ready = False
             for key, _mask in events:
                 if key.data is None:
-                    readable.extend(self._accept(stats, start))  # a new client may have sent already
+                    listener_ready = True
                 else:
                     readable.append(key.data)
+            if listener_ready:  # a new client may have sent already: its stop is read now
+                readable.extend(self._accept(stats, start, deadline))
             if len(readable) > 1:  # the read budget goes round the clients
                 k = self._rotation % len(readable)
                 readable = readable[k:] + readable[:k]
+            first = True
             for client in readable:
-                if stats.bytes_in >= _READ_BYTES_PER_POLL:
+                if not first and (stats.bytes_in >= _READ_BYTES_PER_POLL or clock() >= deadline):
                     break  # the rest stays readable for the next poll
                 if not client.dead:
                     self._read(client, stats, start)
+                    first = False
             self._dispatch(deadline, stats)
             if start >= self._next_expiry:
                 self._next_expiry = start + _EXPIRY_EVERY_S
                 self._expire(start, stats)
-            for client in list(self._clients.values()):
+            clients = list(self._clients.values())
+            if len(clients) > 1:
+                k = self._rotation % len(clients)
+                clients = clients[k:] + clients[:k]
+            sent_before = stats.bytes_out
+            for i, client in enumerate(clients):
+                if i and (stats.bytes_out - sent_before >= _WRITE_BYTES_PER_POLL or clock() >= deadline):
+                    # the rest waits for the next poll; only closing clients still get closed
+                    for other in clients[i:]:
+                        if other.closing and not other.outbuf and not other.dead:
+                            self._forget(other, stats, other.closing)
+                    break
                 self._write(client, stats)
         except Exception as exc:  # a bug of ours: logged, and serving goes on next poll
             stats.internal_errors += 1
             self._report(None, exc, None)
-        stats.elapsed_s = time.perf_counter() - start
+        stats.elapsed_s = clock() - start
         return stats
 
     def close(self) -> None:
@@ -1110,9 +1130,11 @@ class CommandServer:
             return f"uid {peer.uid} already has {self.max_clients_per_uid} connections"
         return None
 
-    def _accept(self, stats: PollStats, now: float) -> list[_Client]:
+    def _accept(self, stats: PollStats, now: float, deadline: float = math.inf) -> list[_Client]:
         accepted: list[_Client] = []
         for _ in range(_ACCEPTS_PER_POLL):
+            if time.perf_counter() >= deadline:
+                break  # the rest wait in the backlog for the next poll
             try:
                 sock, _addr = self._listener.accept()
             except (BlockingIOError, InterruptedError):
@@ -1171,20 +1193,28 @@ class CommandServer:
         clients = list(self._clients.values())
         if not clients:
             return
-        # the safety lane first, and outside the request budget: stop and estop are cheap
+        # the safety lane first (stop and estop are cheap), at least one a poll
+        served = 0
         for client in clients:
             if client.lane and not client.dead and not client.closing:
+                if served and time.perf_counter() >= deadline:
+                    break
+                if client.decoder.buffered:
+                    served += 1
                 self._serve(client, stats)
         self._rotation = (self._rotation + 1) % len(clients)
         ready = [c for c in clients[self._rotation:] + clients[:self._rotation] if not c.lane]
+        regular = 0  # at least one request a poll, whatever accepting and reading took
         while ready:
             still_ready = []
             for client in ready:
-                if stats.requests >= self.max_requests_per_poll or time.perf_counter() >= deadline:
+                if stats.requests >= self.max_requests_per_poll or (
+                        regular and time.perf_counter() >= deadline):
                     return
                 if client.dead or client.closing:
                     continue
                 if self._serve(client, stats):
+                    regular += 1
                     still_ready.append(client)
             ready = still_ready
 

@@ -81,6 +81,11 @@ def main(argv=None) -> int:
             raise RuntimeError("engage refused")
         wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 120)
         for k in range(args.rounds):
+            if k:  # a stopped run holds where it was: back to neutral, where a profile starts
+                p = ctl(sock, "move", "0", "0", "0", "0", "0", "0", "--duration", "5")
+                if p.returncode:
+                    raise RuntimeError(f"move back to neutral refused: {p.stderr}")
+                wait_for(sock, lambda st: not st["busy"], 60)
             runner = subprocess.Popen([sys.executable, "-m", "stewartd.cli.stewartctl", "--socket",
                                        str(sock), "run", str(work / "long.toml")], cwd=ROOT,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
