@@ -38,7 +38,7 @@ import structlog
 from stewartd import shm
 from stewartd.loop import STATE_CODES, ControlLoop, State
 from stewartd.loop import CommandRefused as LoopRefused
-from stewartd.protocol import CommandRefused, CommandServer, Deferred
+from stewartd.protocol import CommandRefused, CommandServer, Deferred, Encoded
 from stewartd.supervisor import FAULT_CODES, CommandRejected
 from stewartd.telemetry import FIELDS, TelemetryTap, TelemetryValueError, make_header, stream_rows
 
@@ -255,6 +255,7 @@ class Daemon:
         self.server._on_disconnect = self._disconnected
         self.max_upload_bytes = d.max_upload_bytes
         self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
+        self._status_cache: tuple | None = None  # (cycle, encoded status) of the last status
         #: releases large mappings (plans, run records) a bounded piece a cycle, in the slack
         self.releaser = getattr(loop.planner, "releaser", None) or shm.Releaser()
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
@@ -291,6 +292,16 @@ class Daemon:
             for up in uploads.values():
                 os.close(up.fd)
             self.loop.planner.discard([up.path for up in uploads.values()])
+
+    def _status(self) -> dict:
+        loop = self.loop
+        out = loop.status()
+        out["loop"] = self.stats.as_dict()
+        out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["name"],
+                       "summarising": self._run["summary"] is not None}
+                      if self._run is not None else None)
+        out["last_run"] = self.last_run
+        return out
 
     def _upload(self, args, peer) -> dict:
         """A piece of a file for a later ``run`` on this connection, kept in a spool file of the
@@ -330,13 +341,11 @@ class Daemon:
         loop = self.loop
         try:
             if cmd == "status":
-                out = loop.status()
-                out["loop"] = self.stats.as_dict()
-                out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["name"],
-                               "summarising": self._run["summary"] is not None}
-                              if self._run is not None else None)
-                out["last_run"] = self.last_run
-                return out
+                # one snapshot a cycle, encoded once: a flood of status costs the envelope
+                key = (self.stats.cycles, id(self.stats))
+                if self._status_cache is None or self._status_cache[0] != key:
+                    self._status_cache = (key, Encoded(self._status()))
+                return self._status_cache[1]
             if cmd == "faults":
                 return {"faults": [f.as_dict() for f in loop.supervisor.history],
                         "latched": loop.fault.as_dict() if loop.fault else None}

@@ -121,7 +121,7 @@ from stewartd.errors import StewartdError
 
 __all__ = [
     "COMMANDS", "BadFrame", "CommandRefused", "CommandServer", "Connection", "DaemonDisconnected",
-    "Deferred",
+    "Deferred", "Encoded",
     "DaemonNotRunning", "DaemonPermissionDenied", "DaemonRefused", "DaemonTimeout", "FrameDecoder",
     "FrameTooLarge", "Peer", "PollStats", "ProtocolError", "RequestError", "ServerClosedError",
     "ServerSetupError", "SocketInUse", "call", "encode_frame", "error_reply", "ok_reply",
@@ -701,6 +701,27 @@ def parse_request(obj: Any) -> tuple[int, str, Command]:
 
 # ---------------------------------------------------------------------------------------------
 # Replies
+
+
+class Encoded:
+    """A result a handler has already encoded (msgpack of a map): the server splices it into
+    the reply without encoding it again, so that a snapshot many clients ask for in one cycle
+    (``status`` under a flood) is encoded once."""
+
+    __slots__ = ("payload",)
+
+    def __init__(self, result: Mapping):
+        self.payload = msgpack.packb(dict(result), use_bin_type=True, default=_to_msgpack)
+
+
+_OK_HEAD = b"\x83\xa2id"
+_OK_MID = b"\xa2ok\xc3\xa6result"
+
+
+def _encoded_reply(request_id: int, result: Encoded) -> bytes:
+    """The frame of ``{"id": id, "ok": True, "result": <result>}`` from the encoded result."""
+    body = _OK_HEAD + msgpack.packb(request_id) + _OK_MID + result.payload
+    return _PREFIX.pack(len(body)) + body
 
 
 def ok_reply(request_id: int, result: Mapping) -> dict:
@@ -1314,6 +1335,12 @@ class CommandServer:
                 result.client_id, result.request_id, result.cmd = peer.client_id, request_id, cmd
                 client.deferred += 1
                 return b""
+            if isinstance(result, Encoded):
+                frame = _encoded_reply(request_id, result)
+                if len(frame) > self.max_outbuf_bytes:
+                    raise ValueError(f"the reply to {cmd} is {len(frame)} bytes, over the "
+                                     f"{self.max_outbuf_bytes}-byte output limit")
+                return frame
             if result is None:
                 result = {}
             if not isinstance(result, Mapping):

@@ -823,3 +823,19 @@ def test_the_safety_lane_serves_one_stop_and_says_why_it_closes(path):
         assert "at most 2 connections" in replies[0]["error"]["message"]
         for s in held:
             s.close()
+
+
+def test_an_encoded_result_is_spliced_into_the_reply_unchanged(path):
+    """A handler's pre-encoded snapshot (status under a flood: encoded once a cycle) reads back
+    exactly as the same result encoded per request."""
+    from stewartd.protocol import Encoded
+
+    result = {"state": "ENGAGED", "pose": [0.0, 0.001, -0.5, 1e-9, 0, 0], "n": 2**40, "x": None}
+    snapshot = Encoded(result)
+    with CommandServer(path, lambda cmd, args, peer: snapshot) as server, connect(path) as sock:
+        for rid in (0, 7, 2**31, 2**64 - 1):
+            sock.sendall(request(rid, "status"))
+        for _ in range(20):
+            server.poll(0.005)
+        replies, _ = read_frames(sock, 4)
+    assert replies == [{"id": rid, "ok": True, "result": result} for rid in (0, 7, 2**31, 2**64 - 1)]
