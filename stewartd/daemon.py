@@ -30,7 +30,7 @@ import os
 import signal
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import structlog
@@ -117,7 +117,7 @@ class LoopStats:
     compute: Histogram
     lateness: Histogram
     #: the socket's share of a period (CommandServer.poll, all clients): what clients cost
-    serve: Histogram = None  # type: ignore[assignment]
+    serve: Histogram = field(default_factory=Histogram)
     missed_deadlines: int = 0
     streak: int = 0
     longest_streak: int = 0
@@ -132,10 +132,6 @@ class LoopStats:
                 "lateness_max_s": self.lateness.max,
                 "serve_p50_s": self.serve.percentile(50), "serve_p99_s": self.serve.percentile(99),
                 "serve_max_s": self.serve.max}
-
-    def __post_init__(self):
-        if self.serve is None:
-            self.serve = Histogram()
 
 
 _dma_latency_fd: int | None = None
@@ -250,9 +246,8 @@ class Daemon:
         d = rig.daemon
         self.server = (socket_path if isinstance(socket_path, CommandServer)
                        else open_server(rig, socket_path))
-        self.server.set_handler(self.handle)
-        self.server._on_internal_error = self._internal_error
-        self.server._on_disconnect = self._disconnected
+        self.server.set_handler(self.handle, on_internal_error=self._internal_error,
+                                on_disconnect=self._disconnected)
         self.max_upload_bytes = d.max_upload_bytes
         self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
         self._status_cache: tuple | None = None  # (cycle, encoded status) of the last status
@@ -481,7 +476,7 @@ class Daemon:
         mine = self._uploads.get(peer.client_id, {})
         taken = {name: up for name, up in mine.items() if up.final}
         recipe = ProfileRecipe(args.scenario, self.rig.trajectory.ramp_s, args.duration_s,
-                               tuple(self.loop.pose_cmd.tolist()), self.rig.rig.name,
+                               tuple(self.loop.pose_cmd.tolist()),
                                tuple((name, up.path) for name, up in taken.items()))
         # (refused at once if the loop is not at rest; the uploads stay for another try)
         ticket = self.loop.run(recipe, redesign=True)

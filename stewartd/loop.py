@@ -190,7 +190,7 @@ class ControlLoop:
         self.transfer_controller = transfer_controller
         self._active = controller
         self.planner = planner or InlinePlanner(rig)
-        #: the plan being waited for: (ticket, after, internal, profile, design_for)
+        #: the plan being waited for: (ticket, after, profile, design_for)
         self._pending: tuple | None = None
         self._pending_cycles = 0
         self._plan_timeout_cycles = int(PLAN_TIMEOUT_S * rig.loop.rate_hz)
@@ -234,8 +234,9 @@ class ControlLoop:
 
     def _segment(self, profile: Profile, after: State, internal: bool = False,
                  redesign: bool = False) -> int | None:
-        """Follow ``profile`` (checked by :func:`stewartd.planner.plan_segment`: operator
-        motions in full, the loop's own engage, park and fade in leg space). With the inline
+        """Follow ``profile``: the loop's own engage, park and fade (``internal``) as a
+        :class:`LiveMove`, checked now; an operator's motion checked in full by
+        :func:`stewartd.planner.plan_segment`. With the inline
         planner it is planned now (a refusal raises) and followed from the next cycle, and None
         is returned. With the planning process the request goes out and its ticket is returned:
         the loop holds where it is until the answer comes (:meth:`_take_plan`), and the answer
@@ -251,20 +252,18 @@ class ControlLoop:
             return None
         design_for = self._standing.name if redesign and self._standing.needs_design else None
         try:
-            ticket = self.planner.submit(profile, internal, design_for)
+            ticket = self.planner.submit(profile, design_for)
         except PlanRefused as err:  # the planning process is gone: plan here from now on
             self._planner_lost(str(err))
-            ticket = self.planner.submit(profile, internal, design_for)
+            ticket = self.planner.submit(profile, design_for)
         self._cancel("replaced by a new motion")
-        self._pending = (ticket, after, internal, profile, design_for)
+        self._pending = (ticket, after, profile, design_for)
         self._pending_cycles = 0
         self._traj = None
         if self.planner.inline:
             result = self.planner.poll()
             if result.error is not None:
                 self._pending = None
-                if internal:
-                    raise CommandRefused(self.state, result.error)
                 raise PlanRefused(result.error)
             self._take_plan(result)
             self.plans_done.clear()  # answered by the call itself
@@ -301,7 +300,7 @@ class ControlLoop:
         (an engage that cannot be planned goes back to STANDBY; nothing moved)."""
         if self._pending is None or result.ticket != self._pending[0]:
             return  # an answer to a request that a stop, a fault or a reset cancelled
-        ticket, after, internal = self._pending[:3]
+        ticket, after = self._pending[:2]
         self._pending = None
         if result.error is not None:
             self._refused(ticket, result.error)
@@ -540,9 +539,9 @@ class ControlLoop:
         try:
             result = self.planner.poll()
         except ValueError as err:  # the planning process died: plan the request here
-            ticket, after, internal, profile, design_for = self._pending
+            ticket, after, profile, design_for = self._pending
             self._planner_lost(str(err))
-            self.planner.submit(profile, internal, design_for)
+            self.planner.submit(profile, design_for)
             r = self.planner.poll()
             result = type(r)(ticket, r.traj, r.design, r.error, r.info)
         if result is not None:

@@ -82,29 +82,26 @@ class ProfileRecipe:
     ``scenario`` is a built-in name or the text of a scenario TOML; ``uploads`` pairs the name a
     scenario's ``profile.csv`` gives with the daemon's own spool file of that ``upload`` (the
     daemon never opens a path a client names); ``duration_s`` None means the scenario's;
-    ``rig_name`` refuses a scenario written for another rig. The spool files are removed once
+    a scenario written for another rig is refused (``scenario.check_rig``). The spool files are removed once
     read (here, off the loop: a file of megabytes takes a while to free)."""
 
     scenario: object  # str (a run request) or a parsed Scenario (stewartctl sim, tests)
     ramp_s: float
     duration_s: float | None
     start_pose: tuple
-    rig_name: str = ""
     uploads: tuple = ()
 
-    def build(self) -> "tuple[Profile, dict]":
+    def build(self, rig: "RigConfig") -> "tuple[Profile, dict]":
         """The profile and what the daemon needs of the scenario (``name``, ``excited_axes``,
         ``duration_s``). Raises ``ValueError`` (ScenarioError, TrajectoryError, PlanRefused)
         naming the key, line or field."""
-        from stewartd.scenario import ScenarioError, scenario_from_request
+        from stewartd.scenario import ScenarioError, check_rig, scenario_from_request
         from stewartd.trajectory import TrajectoryError
 
         try:
             sc = (scenario_from_request(self.scenario) if isinstance(self.scenario, str)
                   else self.scenario)
-            if self.rig_name and sc.rig is not None and sc.rig != self.rig_name:
-                raise ScenarioError(f"{sc.source}: rig: scenario {sc.name!r} is for rig {sc.rig!r}, "
-                                    f"the configuration is {self.rig_name!r}")
+            check_rig(sc, rig)
             duration = sc.duration_s if self.duration_s is None else self.duration_s
             files = dict(self.uploads)
             if isinstance(self.scenario, str) and sc.profile.csv is not None:
@@ -138,22 +135,21 @@ class PlanResult:
     info: dict | None = None  #: a run's scenario: name, excited_axes, duration_s
 
 
-def plan_segment(rig: "RigConfig", profile: Profile, internal: bool) -> LegTrajectory:
-    """Sample ``profile`` at the loop rate and check it. An operator's motion (``internal``
-    false) is checked in full (:func:`check_trajectory`: workspace with margin, axis limits, leg
-    speed and acceleration); the loop's own engage, park and fade segments leave the pose-limit
-    box by design (the settled pose sits low), so they are checked in leg space only, against
-    the cushion margin and the leg speed limit. Raises :class:`PlanRefused`."""
-    return plan_with_info(rig, profile, internal)[0]
+def plan_segment(rig: "RigConfig", profile: Profile) -> LegTrajectory:
+    """Sample an operator's motion at the loop rate and check it in full (a move's minimum
+    duration, :func:`check_trajectory`: workspace with margin, axis limits, leg speed and
+    acceleration). The loop's own engage, park and fade are never planned here
+    (``loop.LiveMove`` checks them). Raises :class:`PlanRefused`."""
+    return plan_with_info(rig, profile)[0]
 
 
-def plan_with_info(rig: "RigConfig", profile, internal: bool) -> tuple[LegTrajectory, dict | None]:
+def plan_with_info(rig: "RigConfig", profile) -> tuple[LegTrajectory, dict | None]:
     """:func:`plan_segment`, and for a :class:`ProfileRecipe` what it says of its scenario."""
     info = None
     if isinstance(profile, ProfileRecipe):
         recipe = profile
         try:
-            profile, info = recipe.build()
+            profile, info = recipe.build(rig)
         except OSError as err:
             raise PlanRefused(f"cannot read the profile: {err.strerror or err}") from None
         except RecursionError:
@@ -161,32 +157,23 @@ def plan_with_info(rig: "RigConfig", profile, internal: bool) -> tuple[LegTrajec
         start = profile.evaluate(np.array([0.0]))[0][0]
         if np.abs(start - np.asarray(recipe.start_pose)).max() > 1e-6:
             raise PlanRefused("the profile must start at the commanded pose (neutral)")
-    if not internal:
-        from stewartd.loop import MoveProfile  # (loop imports this module)
+    from stewartd.loop import MoveProfile  # (loop imports this module)
 
-        if isinstance(profile, MoveProfile):
-            # the continuous quintic, whatever its duration: a move of one period sampled at
-            # the loop rate has zero rate at both of its samples (check_trajectory's
-            # differences catch it too; this says the minimum duration)
-            from stewartd.supervisor import CommandRejected, check_move_duration
+    if isinstance(profile, MoveProfile):
+        # the continuous quintic, whatever its duration: a move of one period sampled at the
+        # loop rate has zero rate at both of its samples (check_trajectory's differences catch
+        # it too; this says the minimum duration)
+        from stewartd.supervisor import CommandRejected, check_move_duration
 
-            try:
-                check_move_duration(rig, profile.a, profile.b, profile.duration_s)
-            except CommandRejected as err:
-                raise PlanRefused(str(err)) from None
-    traj = sample(rig, profile, rig.loop.rate_hz)
-    if internal:
-        m = rig.supervisor.cushion_margin_m
-        lo, hi = rig.legs.min_length_m + m, rig.legs.max_length_m - m
-        if not np.all(np.isfinite(traj.y_d)) or traj.y_d.min() < lo or traj.y_d.max() > hi:
-            raise PlanRefused("the segment would bring a leg within the cushion margin")
-        if np.abs(traj.yd_d).max() > rig.workspace.max_leg_speed_m_s * 1.001:
-            raise PlanRefused("the segment would exceed the leg speed limit")
-    else:
         try:
-            check_trajectory(rig, traj)
-        except ValueError as err:
+            check_move_duration(rig, profile.a, profile.b, profile.duration_s)
+        except CommandRejected as err:
             raise PlanRefused(str(err)) from None
+    traj = sample(rig, profile, rig.loop.rate_hz)
+    try:
+        check_trajectory(rig, traj)
+    except ValueError as err:
+        raise PlanRefused(str(err)) from None
     return traj, info
 
 
@@ -204,12 +191,12 @@ def design_segment(rig: "RigConfig", traj: LegTrajectory, controller_name: str) 
     return design
 
 
-def _plan(rig, profile, internal, controller_name
+def _plan(rig, profile, controller_name
           ) -> tuple[LegTrajectory | None, object, str | None, dict | None]:
     """Plan a request; every failure is an answer (traj None, error): the words of a refusal,
     or for anything unexpected its type only (the details are not for the client)."""
     try:
-        traj, info = plan_with_info(rig, profile, internal)
+        traj, info = plan_with_info(rig, profile)
         design = design_segment(rig, traj, controller_name) if controller_name else None
         return traj, design, None, info
     except (ValueError, ArithmeticError) as err:
@@ -241,10 +228,10 @@ class InlinePlanner:
     def poll_summary(self) -> tuple[int, dict] | None:
         return self._summaries.pop(0) if self._summaries else None
 
-    def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
+    def submit(self, profile: Profile, design_for: str | None = None) -> int:
         ticket = self._next
         self._next += 1
-        traj, design, error, info = _plan(self.rig, profile, internal, design_for)
+        traj, design, error, info = _plan(self.rig, profile, design_for)
         self._done.append(PlanResult(ticket, traj, design, error, info))
         return ticket
 
@@ -309,11 +296,11 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
         if request[0] == "discard":
             InlinePlanner.discard(None, request[1])
             continue
-        _, ticket, profile, internal, controller_name = request
+        _, ticket, profile, controller_name = request
         path = None
         info = None
         try:
-            traj, design, error, info = _plan(rig, profile, internal, controller_name)
+            traj, design, error, info = _plan(rig, profile, controller_name)
             if traj is not None:
                 table = np.empty((len(traj), _WIDTH))
                 table[:, 0] = traj.t_s
@@ -387,8 +374,8 @@ class ProcessPlanner:
             raise PlanRefused(f"the planning process is not available ({err})") from None
         return ticket
 
-    def submit(self, profile: Profile, internal: bool, design_for: str | None = None) -> int:
-        return self._send(lambda t: ("plan", t, profile, internal, design_for))
+    def submit(self, profile: Profile, design_for: str | None = None) -> int:
+        return self._send(lambda t: ("plan", t, profile, design_for))
 
     def _hand_back(self, mapped) -> None:
         """A plan's mapping is closed here: the child unlinks the file, so that freeing its

@@ -989,10 +989,13 @@ class CommandServer:
                               "(is stewartd already running?)")
         os.unlink(path)
 
-    def set_handler(self, handler: Callable[[str, Command, Peer], Mapping | None]) -> None:
-        """Replace the handler (the daemon takes its socket before it builds the loop, and
-        answers ``starting`` until then)."""
+    def set_handler(self, handler: Callable[[str, Command, Peer], Mapping | None], *,
+                    on_internal_error=None, on_disconnect=None) -> None:
+        """Replace the handler and its callbacks (the daemon takes its socket before it builds
+        the loop, and answers ``starting`` until then)."""
         self._handler = handler
+        self._on_internal_error = on_internal_error
+        self._on_disconnect = on_disconnect
 
     # -- public --------------------------------------------------------------------------------
 

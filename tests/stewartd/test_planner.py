@@ -25,23 +25,23 @@ def process_planner():
 def test_the_process_plans_exactly_what_the_inline_planner_plans(motion_bed, process_planner):
     inline = InlinePlanner(motion_bed)
     move = MoveProfile(np.zeros(6), np.array([0.02, 0, 0.05, 0, 0.05, 0]), 2.0)
-    a = inline.poll() if inline.submit(move, False) else None
-    ticket = process_planner.submit(move, False)
+    a = inline.poll() if inline.submit(move) else None
+    ticket = process_planner.submit(move)
     b = process_planner.wait(60)
     assert b.ticket == ticket and b.error is None and a.error is None
     for name in ("t_s", "pose", "pose_rate", "pose_accel", "y_d", "yd_d", "ydd_d"):
         np.testing.assert_array_equal(getattr(a.traj, name), getattr(b.traj, name))
     # a robust law's design for the profile comes with it, the same as designed here
-    process_planner.submit(move, False, "robust-geometric")
+    process_planner.submit(move, "robust-geometric")
     c = process_planner.wait(60)
-    inline.submit(move, False, "robust-geometric")
+    inline.submit(move, "robust-geometric")
     d = inline.poll()
     assert c.design.summary() == d.design.summary()
 
 
 def test_refusals_come_back_as_answers(process_planner):
     far = MoveProfile(np.zeros(6), np.array([0.5, 0, 0, 0, 0, 0]), 20.0)
-    ticket = process_planner.submit(far, False)
+    ticket = process_planner.submit(far)
     r = process_planner.wait(60)
     assert r.ticket == ticket and r.traj is None and "surge" in r.error
     assert process_planner.poll() is None  # nothing else pending, and it does not block
@@ -215,7 +215,7 @@ def test_a_csv_run_is_read_and_planned_in_the_process(motion_bed, process_planne
     for path, expect in ((good, None), (bad, "bad.csv:3: heave_m"), (tmp_path / "missing.csv", "cannot read")):
         sc = parse_scenario(tomllib.loads(f'duration_s = 12.0\n[profile]\ncsv = "{path}"\n'),
                             "<test>", "test")
-        process_planner.submit(ProfileRecipe(sc, 2.0, 12.0, (0.0,) * 6), False)
+        process_planner.submit(ProfileRecipe(sc, 2.0, 12.0, (0.0,) * 6))
         r = process_planner.wait(60)
         if expect is None:
             assert r.error is None and abs(r.traj.pose[:, 2]).max() > 0.015
