@@ -140,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         if removed:
             structlog.get_logger("stewartd").info("stale_files_removed", files=removed)
         faults = [parse_sil_fault(f) for f in args.sil_fault]
-        loop = build(rig, args.backend, args.seed, faults)
+        with answering_starting(server):  # building takes seconds (a cold numba cache: 20 s)
+            loop = build(rig, args.backend, args.seed, faults)
         structlog.get_logger("stewartd").info("board_opened", backend=args.backend,
                                               lock=f"{args.socket}.lock")
         config_text = read_rig_text(args.config)
@@ -158,6 +159,31 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stewartd: cannot start: {err}", file=sys.stderr)
         return 1
     return daemon.run()
+
+
+class answering_starting:
+    """While the loop is built, a thread polls the socket, so that clients get ``starting``
+    at once rather than a timeout. The loop's thread does not touch the server meanwhile, and
+    the thread is joined before the daemon takes the server over."""
+
+    def __init__(self, server):
+        import threading
+
+        self.server = server
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="stewartd-starting", daemon=True)
+
+    def _serve(self) -> None:
+        while not self._done.wait(0.01):
+            self.server.poll(0.005)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        self._thread.join()
 
 
 def take_lock(socket_path: str) -> int:

@@ -373,7 +373,7 @@ def _wait(args: argparse.Namespace) -> int:
     wait with a failure (unless that is what was asked for)."""
     import time
 
-    from stewartd.protocol import DaemonNotRunning, call
+    from stewartd.protocol import DaemonNotRunning, DaemonRefused, DaemonTimeout, call
 
     from stewartd.loop import State
 
@@ -386,9 +386,12 @@ def _wait(args: argparse.Namespace) -> int:
     t_end = time.monotonic() + args.timeout_s
     st = None
     while True:
-        try:  # a daemon still starting (no socket yet) is waited for too
+        try:  # a daemon still starting (no socket yet, or answering "starting") is waited for
             st = call(args.socket, "status", timeout_s=args.timeout)
-        except DaemonNotRunning as err:
+        except (DaemonNotRunning, DaemonTimeout, DaemonRefused) as err:
+            if isinstance(err, DaemonRefused) and err.code != "starting":
+                _report(args, "wait", err)
+                return 1
             if time.monotonic() > t_end:
                 _report(args, "wait", err)
                 return 1
