@@ -43,8 +43,13 @@ def exchange(sock_path, data: bytes, timeout_s: float = 10.0) -> list[dict]:
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(timeout_s)
         s.connect(str(sock_path))
-        s.sendall(data)
-        s.shutdown(socket.SHUT_WR)  # all it sends: the daemon answers, then closes
+        try:
+            s.sendall(data)
+            s.shutdown(socket.SHUT_WR)  # all it sends: the daemon answers, then closes
+        except BrokenPipeError:
+            # the daemon answered a bad frame and closed before the rest was sent: its reply
+            # is still in this socket's receive queue
+            pass
         decoder = FrameDecoder(1 << 24)
         out: list[dict] = []
         try:
