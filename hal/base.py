@@ -27,7 +27,7 @@ import numpy as np
 from stewartd.errors import StewartdError
 
 if TYPE_CHECKING:
-    from stewartd.config import RigConfig
+    from stewartd.rig.config import RigConfig
 
 
 class HALError(StewartdError):

@@ -1,3 +1,18 @@
-"""stewartd: control software for hydraulic Stewart-platform motion bases."""
+"""stewartd: control software for hydraulic Stewart-platform motion bases.
+
+One subpackage per layer, each importing only the layers below it:
+
+- ``rig``: the rig file and the mathematics of the platform (pure functions on arrays);
+- ``control``: what a cycle computes from measurements (controllers, their design, the
+  velocity estimator, the channel layout, trajectories);
+- ``studies``: what a run is asked to do and how it is measured (scenario files, metrics);
+- ``interfaces``: the bytes between stewartd and its clients (framing, message models, the
+  endpoints, the client, the telemetry format);
+- ``runtime``: the loop on a clock with its supervisor, planner, daemon and the one assembly;
+- ``cli``: ``stewartctl`` and ``stewartd``.
+
+``stewartd.errors`` (typed errors) may be imported from anywhere; ``hal`` sits beside the
+package, above ``rig`` (a board knows its rig file) and below ``runtime``.
+"""
 
 __version__ = "0.1.0"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from stewartd.config import load_rig
+from stewartd.rig.config import load_rig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO_ROOT / "config"

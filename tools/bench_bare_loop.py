@@ -4,7 +4,7 @@
 The daemon issue's missed-deadline target is "under 0.1 % (or no more than the bare loop
 misses)". This measures that bare loop on this machine, in the same run as cyclictest at the
 same priority and period: absolute ``clock_nanosleep`` deadlines, SCHED_FIFO, mlockall,
-``/dev/cpu_dma_latency`` 0 (``stewartd.daemon.try_realtime``, ``sleep_until_ns``), overruns
+``/dev/cpu_dma_latency`` 0 (``stewartd.runtime.daemon.try_realtime``, ``sleep_until_ns``), overruns
 skipped and counted as the daemon does, and an empty cycle.
 
     .venv/bin/python tools/bench_bare_loop.py [--duration 60] [--priority 80]
@@ -26,7 +26,7 @@ sys.path.insert(0, str(REPO / "tools"))
 
 from bench_realtime import parse_cyclictest_histogram  # noqa: E402
 
-from stewartd.daemon import Histogram, sleep_until_ns, try_realtime  # noqa: E402
+from stewartd.runtime.daemon import Histogram, sleep_until_ns, try_realtime  # noqa: E402
 
 
 def bare_loop(duration_s: float, period_ns: int = 1_000_000, busy_ns: int = 0) -> dict:

@@ -40,15 +40,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stewartd.cli.daemon import build  # noqa: E402
-from stewartd.config import load_rig  # noqa: E402
-from stewartd.loop import State  # noqa: E402
-from stewartd.scenario import load_scenario  # noqa: E402
-from stewartd.trajectory import sample  # noqa: E402
+from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.runtime.loop import State  # noqa: E402
+from stewartd.studies.scenario import load_scenario  # noqa: E402
+from stewartd.control.trajectory import sample  # noqa: E402
 
 try:
-    from stewartd.design import design_for
-except ImportError:  # before design_for moved to stewartd.design
-    from stewartd.sim import design_for
+    from stewartd.control.design import design_for
+except ImportError:  # before design_for moved to stewartd.control.design
+    from stewartd.runtime.sim import design_for
 
 CONTROLLERS = ("pd", "robust-lyapunov", "robust-geometric")
 BUDGET_P99_US = 250.0

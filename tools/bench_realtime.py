@@ -569,7 +569,7 @@ def _connect(path: str, timeout_s: float = 1.0) -> socket.socket | None:
 def worker_status(path: str, max_s: float) -> dict:
     """Pipeline ``status`` requests without waiting, read the replies as they come; reconnect
     when the daemon drops the connection."""
-    from stewartd.protocol import FrameDecoder, ProtocolError, encode_frame
+    from stewartd.interfaces.framing import FrameDecoder, ProtocolError, encode_frame
 
     res = {"kind": "status", "sent": 0, "answered": 0, "refused": {}, "connections": 0,
            "connect_failures": 0, "closed_by_daemon": 0, "bad_replies": 0, "max_in_flight": 0}
@@ -654,7 +654,7 @@ def garbage_bytes(kind: str) -> tuple[bytes, int, bool]:
     connection after them)."""
     import msgpack
 
-    from stewartd.protocol import encode_frame
+    from stewartd.interfaces.framing import encode_frame
 
     if kind == "oversized":  # a prefix far over max_frame_bytes, then a start of payload
         return struct.pack(">I", 16 << 20) + b"\0" * 4096, 1, True
@@ -677,7 +677,7 @@ def garbage_bytes(kind: str) -> tuple[bytes, int, bool]:
 def worker_garbage(path: str, max_s: float, interval_s: float = 0.02) -> dict:
     """Every ``interval_s``: connect, send one kind of garbage, read the refusals until the
     daemon closes (or we have them all), disconnect."""
-    from stewartd.protocol import FrameDecoder, ProtocolError
+    from stewartd.interfaces.framing import FrameDecoder, ProtocolError
 
     res = {"kind": "garbage", "attempts": 0, "by_kind": {}, "refused": {}, "ok_replies": 0,
            "closed_by_daemon": 0, "no_reply": 0, "connect_failures": 0}
@@ -763,7 +763,7 @@ class Setup:
 
 
 def _call(sock: str, cmd: str, args: dict | None = None, timeout_s: float = 5.0) -> dict:
-    from stewartd.protocol import call
+    from stewartd.interfaces.client import call
 
     return call(sock, cmd, args, timeout_s=timeout_s)
 
@@ -827,7 +827,7 @@ def _window(setup: Setup, sock: str, t0: float, p: subprocess.Popen, has_stats: 
     loop statistics. Returns them, the state changes seen ([t_s, state]), what the motion was,
     notes (refusals, failures), and where the missed deadlines came: the polls between which
     the count grew, with the states at both ends and the last command sent before."""
-    from stewartd.protocol import DaemonRefused
+    from stewartd.interfaces.client import DaemonRefused
 
     t_end = t0 + setup.duration_s
     states: list[list] = []
@@ -899,7 +899,8 @@ def _window(setup: Setup, sock: str, t0: float, p: subprocess.Popen, has_stats: 
 
 
 def run_once(setup: Setup, name: str, flood: bool, tmp: Path) -> dict:
-    from stewartd.protocol import COMMANDS, DaemonRefused
+    from stewartd.interfaces.messages import COMMANDS
+    from stewartd.interfaces.client import DaemonRefused
 
     children = Children()
     result: dict = {"name": name, "flood": None}
@@ -1059,7 +1060,7 @@ def main(argv: list[str] | None = None) -> int:
         return _worker_main(args.worker, args.socket, args.max_seconds)
 
     try:
-        import stewartd.protocol  # noqa: F401
+        import stewartd.interfaces.unix_socket  # noqa: F401
     except ImportError as err:
         print(f"bench_realtime: cannot import stewartd ({err}): run it with the project's "
               f"interpreter, .venv/bin/python tools/bench_realtime.py", file=sys.stderr)

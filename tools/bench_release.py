@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """What releasing a large shared-memory mapping costs in a process under mlockall, at once and
-spread over bounded steps (``stewartd.shm.Releaser``).
+spread over bounded steps (``stewartd.runtime.shm.Releaser``).
 
 Usage: .venv/bin/python tools/bench_release.py [--chunks MIB,...] [--repeat N] [--fifo PRIO]
                                                [--seconds S] [--json OUT]
 
 The process locks its memory as the daemon does (``mlockall(MCL_CURRENT)`` then
 ``MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT``; refused is reported and the figures are then those
-of an unlocked process). Two files in ``stewartd.shm.shm_dir()`` the size of a ``--seconds``
+of an unlocked process). Two files in ``stewartd.runtime.shm.shm_dir()`` the size of a ``--seconds``
 (default 600) run at 1 kHz: a plan (``(n, 37)`` float64, 178 MB for 600 s, written with
 ``np.save`` as the planning process writes it, mapped read-only and unlinked at once as the loop
 does) and a run record (``(n, 13)`` float64, 62 MB, created sparse and mapped read-write as the
@@ -59,7 +59,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from stewartd import shm  # noqa: E402
+from stewartd.runtime import shm  # noqa: E402
 
 MIB = 1 << 20
 PERIOD_NS = 1_000_000

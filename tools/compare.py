@@ -33,9 +33,9 @@ DEFAULT = ("paper-angular", "paper-translational", "paper-angular-heavy", "proto
 
 
 def _one(job):
-    from stewartd.config import load_rig
-    from stewartd.scenario import load_scenario
-    from stewartd.sim import run_scenario
+    from stewartd.rig.config import load_rig
+    from stewartd.studies.scenario import load_scenario
+    from stewartd.runtime.sim import run_scenario
 
     scenario, controller, overrides = job
     sc = load_scenario(scenario)

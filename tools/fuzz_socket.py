@@ -68,7 +68,7 @@ messages left when the server closed a connection go on a new connection (a cont
 so that the whole budget is sent.
 
 Nothing sent may move or stop the platform, nor reset the statistics: every frame is decoded
-here as the daemon decodes it and validated with ``stewartd.protocol.parse_request``, and one
+here as the daemon decodes it and validated with ``stewartd.interfaces.messages.parse_request``, and one
 that would pass as anything but ``status``, ``faults``, ``stats`` without reset, a ``run`` that
 is refused for its scenario (not a built-in name, and either not a valid scenario or a CSV
 profile of a file this tool knows to be unreadable as one) or an ``upload`` of garbage is drawn
@@ -147,22 +147,13 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from stewartd.protocol import (  # noqa: E402
-    COMMANDS,
-    CommandServer,
-    Connection,
-    DaemonDisconnected,
-    DaemonNotRunning,
-    DaemonRefused,
-    DaemonTimeout,
-    FrameDecoder,
-    FrameTooLarge,
-    ProtocolError,
-    RequestError,
-    call,
-    encode_frame,
-    parse_request,
-)
+from stewartd.interfaces.messages import COMMANDS, RequestError, parse_request
+
+from stewartd.interfaces.unix_socket import CommandServer
+
+from stewartd.interfaces.client import Connection, DaemonDisconnected, DaemonNotRunning, DaemonRefused, DaemonTimeout, call
+
+from stewartd.interfaces.framing import FrameDecoder, FrameTooLarge, ProtocolError, encode_frame
 
 REPLY_TIMEOUT_S = 10.0  # an owed reply not in by then is unanswered
 STOP_TIMEOUT_S = 5.0  # the stop under saturation
@@ -896,7 +887,7 @@ class Verdicts:
     def scenario_refused(self, text: str) -> bool:
         """Whether the daemon must refuse ``text`` as a run's scenario: not a built-in name and
         either not a valid scenario, or a CSV profile of a file known not to be one."""
-        from stewartd.scenario import BUILT_IN, parse_scenario
+        from stewartd.studies.scenario import BUILT_IN, parse_scenario
 
         if text.strip() in BUILT_IN:
             return False

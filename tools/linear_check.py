@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Linearised stability of one leg's loop (stewartd.linear) for a few velocity gains, in each
+"""Linearised stability of one leg's loop (stewartd.control.linear) for a few velocity gains, in each
 modal mass of the nominal linkspace inertia M1_bar, with the viscous friction only (a leg in
 motion) and with the friction's slope at rest (the SIL plant's Stribeck law smoothed over
 sil.friction_smoothing_m_s).
@@ -19,9 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hal.sil import HydraulicPlant  # noqa: E402
-from stewartd.config import load_rig  # noqa: E402
-from stewartd.design import nominal_M1  # noqa: E402
-from stewartd.linear import leg_loop_poles  # noqa: E402
+from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.control.design import nominal_M1  # noqa: E402
+from stewartd.control.linear import leg_loop_poles  # noqa: E402
 
 
 def main() -> int:

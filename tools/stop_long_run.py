@@ -3,7 +3,7 @@
 The finding it checks: a ``stop`` during a 600 s CSV run tripped the supervisor's
 ``deadline_streak`` (70 cycles missed in a row), twice out of two, because the plan's 178 MB of
 locked pages and the run record's 62 MB were unmapped and freed inside one cycle. Now they are
-released a piece a cycle (stewartd.shm.Releaser). This starts the daemon (realtime clock, SIL
+released a piece a cycle (stewartd.runtime.shm.Releaser). This starts the daemon (realtime clock, SIL
 rig), engages, runs a CSV profile of ``--duration`` seconds (uploaded by ``stewartctl run``),
 stops it after a few seconds, and reports the longest overrun streak and missed deadlines
 around the stop, and any fault; ``--rounds`` times.

@@ -116,7 +116,7 @@ def legs(q, B, P, z0, R, dR, y, n, J):
 @njit(cache=True)
 def rigid_body(q, qd, par, R, M, h):
     """Workspace M (6, 6) and h = C q_dot + G (6,) with a centre-of-mass offset c
-    (stewartd.dynamics, written out for the compiled loop; tests compare the two)."""
+    (stewartd.rig.dynamics, written out for the compiled loop; tests compare the two)."""
     m = par[P_MASS]
     ix, iy, iz = par[P_IX], par[P_IY], par[P_IZ]
     c0, c1, c2 = par[P_CX], par[P_CY], par[P_CZ]

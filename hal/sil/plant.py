@@ -26,7 +26,7 @@ from hal.sil import kernel as K
 from stewartd.errors import StewartdError
 
 if TYPE_CHECKING:
-    from stewartd.config import RigConfig
+    from stewartd.rig.config import RigConfig
 
 ATMOSPHERE_PA = 101325.0
 FAULT_KINDS = ("lvdt_break", "lvdt_stuck", "valve_stuck", "supply_loss", "noise_burst")

@@ -49,10 +49,10 @@ def build(rig, backend: str, seed: int = 0, faults=()):
     import structlog
 
     from hal.registry import open_board
-    from stewartd.controllers import controller_class
-    from stewartd.design import compute_design
-    from stewartd.loop import ControlLoop, settled_pose
-    from stewartd.workspace import sample_reachable
+    from stewartd.control.controllers import controller_class
+    from stewartd.control.design import compute_design
+    from stewartd.runtime.loop import ControlLoop, settled_pose
+    from stewartd.rig.workspace import sample_reachable
 
     options = ({"seed": seed, "initial_pose": settled_pose(rig), "faults": tuple(faults)}
                if backend == "sil" else {})
@@ -65,9 +65,9 @@ def build(rig, backend: str, seed: int = 0, faults=()):
         # 20 % of the pose limits (where Assumption 2 holds on the reference rigs; over the
         # whole workspace it does not) and the path of its own engage and park between the
         # settled pose and neutral, with the leg speed and acceleration bounds of that move.
-        # A `run` gets a design of its own profile (stewartd.planner).
-        from stewartd.loop import MoveProfile
-        from stewartd.trajectory import sample
+        # A `run` gets a design of its own profile (stewartd.runtime.planner).
+        from stewartd.runtime.loop import MoveProfile
+        from stewartd.control.trajectory import sample
 
         probe = ControlLoop(rig, board, controller_class("pd")(rig))
         start = settled_pose(rig)
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="validate the configuration, print the rig summary and exit")
     args = parser.parse_args(argv)
 
-    from stewartd.config import load_rig, permitted_ids, read_rig_text
+    from stewartd.rig.config import load_rig, permitted_ids, read_rig_text
 
     try:
         rig = load_rig(args.config)
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         print(str(err), file=sys.stderr)
         return 1
     if args.check:
-        from stewartd.summary import format_summary, rig_summary
+        from stewartd.rig.summary import format_summary, rig_summary
 
         print(format_summary(rig_summary(rig), args.config))
         return 0
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     _configure_logging()
     import structlog
 
-    from stewartd.daemon import Daemon, open_server
+    from stewartd.runtime.daemon import Daemon, open_server
 
     # Start-up order: the single-instance lock and the socket first, and only then the board:
     # a second daemon must fail before it touches the hardware of the first.
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         config_text = read_rig_text(args.config)
         if args.clock == "realtime":
             # plans (tens to hundreds of ms each) are made in a child process, off the loop
-            from stewartd.planner import ProcessPlanner
+            from stewartd.runtime.planner import ProcessPlanner
 
             loop.planner = ProcessPlanner(config_text, args.config)
         daemon = Daemon(rig, loop, server, clock=args.clock, config_text=config_text)
@@ -192,7 +192,7 @@ def take_lock(socket_path: str) -> int:
     holds the owner's pid. Raises ``SocketInUse`` naming the owner when another daemon has it."""
     import fcntl
 
-    from stewartd.protocol import SocketInUse
+    from stewartd.interfaces.unix_socket import SocketInUse
 
     path = f"{socket_path}.lock"
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o644)
@@ -213,7 +213,7 @@ def remove_stale_files() -> list[str]:
     """Files a dead daemon left in shared memory (plans, run records, uploads: SIGKILL leaves
     them): removed at start."""
     try:
-        from stewartd.shm import remove_stale
+        from stewartd.runtime.shm import remove_stale
     except ImportError:  # pragma: no cover
         return []
     return remove_stale()

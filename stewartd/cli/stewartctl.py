@@ -22,8 +22,8 @@ def _config_check(args: argparse.Namespace) -> int:
     they are reported as problems with their key path, like the file's own."""
     from pathlib import Path
 
-    from stewartd.config import load_rig, system_problems
-    from stewartd.summary import format_summary, rig_summary
+    from stewartd.rig.config import load_rig, system_problems
+    from stewartd.rig.summary import format_summary, rig_summary
 
     try:
         rig = load_rig(args.file)
@@ -49,7 +49,7 @@ def _config_check(args: argparse.Namespace) -> int:
 
 
 def _load(file: str, overrides=None):
-    from stewartd.config import load_rig
+    from stewartd.rig.config import load_rig
 
     try:
         return load_rig(file, overrides)
@@ -59,15 +59,15 @@ def _load(file: str, overrides=None):
 
 
 def _design(args: argparse.Namespace) -> int:
-    from stewartd.design import compute_design
+    from stewartd.control.design import compute_design
 
     rig = _load(args.file, args.set)
     if rig is None:
         return 1
     if args.scenario:
-        from stewartd.scenario import load_scenario
-        from stewartd.sim import design_for
-        from stewartd.trajectory import sample
+        from stewartd.studies.scenario import load_scenario
+        from stewartd.runtime.sim import design_for
+        from stewartd.control.trajectory import sample
 
         try:
             sc = load_scenario(args.scenario)
@@ -103,8 +103,8 @@ def _design(args: argparse.Namespace) -> int:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from stewartd.scenario import load_scenario
-    from stewartd.sim import run_scenario
+    from stewartd.studies.scenario import load_scenario
+    from stewartd.runtime.sim import run_scenario
 
     rig = _load(args.config, args.set)
     if rig is None:
@@ -121,9 +121,9 @@ def _sim(args: argparse.Namespace) -> int:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(s, fh, indent=2, default=float)
     if args.plot:
-        from stewartd import metrics
-        from stewartd.sim import ANGULAR
-        from stewartd.workspace import AXES
+        from stewartd.studies import metrics
+        from stewartd.runtime.sim import ANGULAR
+        from stewartd.rig.workspace import AXES
 
         rec = result.record
         axes = list(sc.excited_axes()) or list(AXES)
@@ -150,7 +150,7 @@ def axis_line(axis: str, m: dict) -> str:
 
 
 def format_sim(s: dict) -> str:
-    from stewartd.workspace import AXES
+    from stewartd.rig.workspace import AXES
 
     lines = [f"{s['controller']} on {s['scenario']}"]
     for a in AXES:
@@ -180,8 +180,7 @@ DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
 
 def _report(args: argparse.Namespace, cmd: str, err: Exception) -> None:
     """One operator's message for a failure to talk to the daemon."""
-    from stewartd.protocol import (DaemonDisconnected, DaemonNotRunning, DaemonPermissionDenied,
-                                   DaemonRefused, DaemonTimeout)
+    from stewartd.interfaces.client import DaemonDisconnected, DaemonNotRunning, DaemonPermissionDenied, DaemonRefused, DaemonTimeout
 
     if isinstance(err, DaemonNotRunning):
         text = str(err)
@@ -203,7 +202,7 @@ _PLANNED = {"engage", "park", "move", "run"}
 
 
 def _daemon(args: argparse.Namespace, cmd: str, cmd_args: dict | None = None):
-    from stewartd.protocol import call
+    from stewartd.interfaces.client import call
 
     timeout = max(args.timeout, 60.0) if cmd in _PLANNED else args.timeout
     try:
@@ -273,7 +272,7 @@ def _read_run_files(name: str) -> tuple[str, dict[str, bytes]]:
     import tomllib
     from pathlib import Path
 
-    from stewartd.scenario import BUILT_IN, MAX_SCENARIO_BYTES
+    from stewartd.studies.scenario import BUILT_IN, MAX_SCENARIO_BYTES
 
     path = Path(name)
     if name in BUILT_IN or not path.exists():
@@ -307,7 +306,8 @@ def _read_run_files(name: str) -> tuple[str, dict[str, bytes]]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from stewartd.protocol import MAX_UPLOAD_CHUNK_BYTES, Connection
+    from stewartd.interfaces.messages import MAX_UPLOAD_CHUNK_BYTES
+    from stewartd.interfaces.client import Connection
 
     try:
         text, files = _read_run_files(args.profile)
@@ -373,9 +373,9 @@ def _wait(args: argparse.Namespace) -> int:
     wait with a failure (unless that is what was asked for)."""
     import time
 
-    from stewartd.protocol import DaemonNotRunning, DaemonRefused, DaemonTimeout, call
+    from stewartd.interfaces.client import DaemonNotRunning, DaemonRefused, DaemonTimeout, call
 
-    from stewartd.loop import State
+    from stewartd.runtime.loop import State
 
     wanted = {w.strip().upper() for w in args.states.split(",")}
     unknown = wanted - {s.value for s in State}
@@ -434,7 +434,7 @@ def _stats(args: argparse.Namespace) -> int:
 
 def _subscribe(args: argparse.Namespace, decimation: int, duration_s: float | None):
     """(connection, header) of a telemetry subscription, or None after reporting why not."""
-    from stewartd.protocol import Connection
+    from stewartd.interfaces.client import Connection
 
     try:
         conn = Connection(args.socket, args.timeout)
@@ -457,8 +457,8 @@ def _push_timeout(header: dict) -> float:
 
 def _record_stream(conn, writer, header: dict, args: argparse.Namespace, rate: float) -> bool:
     """Write pushed frames until the subscription ends; False when the stream stopped early."""
-    from stewartd.protocol import DaemonDisconnected, DaemonTimeout
-    from stewartd.telemetry import TelemetryError
+    from stewartd.interfaces.client import DaemonDisconnected, DaemonTimeout
+    from stewartd.interfaces.recording import TelemetryError
 
     while True:
         try:
@@ -481,7 +481,7 @@ def _record_stream(conn, writer, header: dict, args: argparse.Namespace, rate: f
 
 def _record(args: argparse.Namespace) -> int:
     """Record every cycle (or every --decimation-th) for --duration seconds to FILE."""
-    from stewartd.telemetry import StreamWriter, TelemetryError
+    from stewartd.interfaces.recording import StreamWriter, TelemetryError
 
     got = _subscribe(args, args.decimation, args.duration)
     if got is None:
@@ -549,7 +549,7 @@ def _last_row(header: dict, frame: dict) -> dict:
 
 def _watch(args: argparse.Namespace) -> int:
     """A live view of the daemon from its telemetry, refreshed about ten times a second."""
-    from stewartd.protocol import DaemonDisconnected, DaemonTimeout
+    from stewartd.interfaces.client import DaemonDisconnected, DaemonTimeout
 
     got = _subscribe(args, args.decimation, args.duration)
     if got is None:
@@ -577,7 +577,8 @@ def _watch(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from stewartd.telemetry import TelemetryError, export_csv, plot_recording, read_recording
+    from stewartd.interfaces.recording import TelemetryError, read_recording
+    from stewartd.interfaces.export import export_csv, plot_recording
 
     if not args.csv and not args.plot:
         print("stewartctl: export: say --csv OUT.csv and/or --plot OUT.png", file=sys.stderr)

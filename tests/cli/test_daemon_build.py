@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from stewartd.cli.daemon import build
-from stewartd.config import parse_rig
-from stewartd.loop import State
+from stewartd.rig.config import parse_rig
+from stewartd.runtime.loop import State
 
 
 def _rig(motion_bed, law):

@@ -17,8 +17,8 @@ from hal.sil.board import SilBoard
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
-BASE_IMPORTS = ("hal, hal.base, hal.registry, stewartd.config, stewartd.kinematics, "
-                "stewartd.dynamics")
+BASE_IMPORTS = ("hal, hal.base, hal.registry, stewartd.rig.config, stewartd.rig.kinematics, "
+                "stewartd.rig.dynamics")
 
 
 def numba_loaded_after(imports: str) -> bool:

@@ -235,7 +235,9 @@ def test_rig_copy(tmp_path):
 def test_garbage_kinds_are_what_they_say():
     import struct
 
-    from stewartd.protocol import BadFrame, FrameDecoder, FrameTooLarge, RequestError, parse_request
+    from stewartd.interfaces.framing import BadFrame, FrameDecoder, FrameTooLarge
+
+    from stewartd.interfaces.messages import RequestError, parse_request
 
     for kind in br.GARBAGE_KINDS:
         data, expected, closes = br.garbage_bytes(kind)

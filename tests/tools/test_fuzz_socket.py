@@ -44,7 +44,8 @@ def _streams(seed: int, connections: int = 40, per_connection: int = 25) -> list
 
 
 def test_same_seed_same_bytes_and_nothing_that_moves_or_stops():
-    from stewartd.protocol import BadFrame, FrameDecoder, FrameTooLarge, RequestError, parse_request
+    from stewartd.interfaces.framing import BadFrame, FrameDecoder, FrameTooLarge
+    from stewartd.interfaces.messages import RequestError, parse_request
 
     a, b = _streams(7), _streams(7)
     assert a == b and a != _streams(8)

@@ -12,7 +12,7 @@ from scipy.optimize import fsolve
 from hal.sil import Fault, HydraulicPlant, PlantOverrides
 from hal.sil import kernel as K
 from hal.sil.stand import LegTestStand
-from stewartd import dynamics as dyn
+from stewartd.rig import dynamics as dyn
 
 DT = 1e-3  # the control period the plant is stepped with
 
@@ -345,7 +345,7 @@ def test_ad_delay_holds_back_the_samples(motion_bed):
     data = motion_bed.model_dump()
     data["sil"]["ad_delay_samples"] = 3
     data["sil"]["lvdt_noise_m"] = 0.0
-    from stewartd.config import parse_rig
+    from stewartd.rig.config import parse_rig
 
     delayed = HydraulicPlant(parse_rig(data, "delayed"), seed=0)
     data["sil"]["ad_delay_samples"] = 0

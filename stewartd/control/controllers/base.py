@@ -1,0 +1,86 @@
+"""The controller interface: linkspace quantities in, six valve volts out.
+
+``update(y, y_dot, y_d, y_dot_d, y_ddot_d)`` takes the measured leg lengths, the estimated
+leg velocities and the desired leg trajectory (m, m/s, m/s^2); a controller fills only
+``_force`` (leg forces in N, positive extends, the paper's u). The base class maps force to
+volts by the force scale (PAPER-NOTES section 8: the paper treats the valve voltage as
+proportional to force), refuses non-finite output (nulls the valves and counts it), clips to
+the DA range and counts the cycles spent saturated. Controllers know nothing of I/O, clocks or
+hydraulics.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from stewartd.rig.config import RigConfig
+    from stewartd.control.design import Design
+
+
+class Controller(ABC):
+    name: ClassVar[str] = "abstract"
+    needs_design: ClassVar[bool] = False
+
+    def __init__(self, rig: "RigConfig", design: "Design | None" = None):
+        if self.needs_design and design is None:
+            raise ValueError(f"controller {self.name} needs a design (stewartd.control.design.compute_design)")
+        self.rig = rig
+        self.design = design
+        self.dt_s = 1.0 / rig.loop.rate_hz
+        self.force_scale_n_per_v = rig.force_scale_n_per_v
+        self._lo, self._hi = rig.io.da_range_v
+        self.cycles = 0
+        self.saturated_cycles = 0
+        self.nonfinite_cycles = 0
+        self.saturated = False  # the last cycle had a valve at a rail
+        self.force_n = np.zeros(6)
+        self.volts = np.zeros(6)
+
+    @abstractmethod
+    def _force(self, y, y_dot, y_d, y_dot_d, y_ddot_d) -> np.ndarray:
+        """Leg forces (N) for this cycle."""
+
+    def update(self, y, y_dot, y_d, y_dot_d, y_ddot_d) -> np.ndarray:
+        u = self._force(y, y_dot, y_d, y_dot_d, y_ddot_d)
+        self.cycles += 1
+        u_l = u.tolist()  # six Python floats: cheaper to scan than numpy reductions
+        if not all(map(math.isfinite, u_l)):
+            self.nonfinite_cycles += 1
+            self.force_n[:] = 0.0
+            self.volts[:] = 0.0
+            self.saturated = False
+            return self.volts
+        self.force_n[:] = u
+        scale = self.force_scale_n_per_v
+        volts = np.divide(u, scale, out=self.volts)
+        lo, hi = self._lo, self._hi
+        if scale > 0:
+            # dividing by a positive number keeps the order: the extreme volts are the extreme
+            # forces divided, so saturation is known without another pass over the array
+            v_max, v_min = max(u_l) / scale, min(u_l) / scale
+        else:
+            v_max, v_min = volts.max(), volts.min()
+        self.saturated = bool(v_max >= hi or v_min <= lo)
+        if self.saturated:
+            self.saturated_cycles += 1
+            np.maximum(volts, lo, out=volts)  # clip to the DA range (only a saturated cycle
+            np.minimum(volts, hi, out=volts)  # has anything outside it)
+        return self.volts
+
+    @property
+    def saturated_fraction(self) -> float:
+        return self.saturated_cycles / self.cycles if self.cycles else 0.0
+
+
+def boundary_layer(mu: np.ndarray, eps: float, rho: float) -> np.ndarray:
+    """The paper's switching term: ``-(mu/|mu|) rho`` outside the layer ``|mu| <= eps``,
+    ``-(mu/eps) rho`` inside it (eq. 26, 42 as corrected in PAPER-NOTES)."""
+    norm = math.sqrt(float(mu @ mu))
+    if norm > eps:
+        return -(rho / norm) * mu
+    return -(rho / eps) * mu

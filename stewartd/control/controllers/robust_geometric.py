@@ -1,0 +1,38 @@
+"""Robust control law 2, geometry-dependent Lyapunov function (PAPER-NOTES section 7).
+
+``u = -Kp1 e - Kv1 e_dot + p1``, ``mu1 = (e_dot + S1 e) rho1``; ``p1 = -(mu1/|mu1|) rho1`` if
+``|mu1| > eps1`` else ``-(mu1/eps1) rho1``. No inverse inertia at run time: the cheap one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from stewartd.control.controllers.base import Controller, boundary_layer
+
+
+class RobustGeometricController(Controller):
+    name = "robust-geometric"
+    needs_design = True
+
+    def __init__(self, rig, design=None):
+        super().__init__(rig, design)
+        c = rig.controller
+        self.kp, self.kv, self.s1, self.eps1 = c.kp_n_m, c.kv_n_s_m, c.s1_per_s, c.eps1
+        self._e = np.zeros(6)
+        self._ed = np.zeros(6)
+
+    def _force(self, y, y_dot, y_d, y_dot_d, y_ddot_d):
+        # the same operations as -kp e - kv e_dot + p1(mu1 = (e_dot + s1 e) rho1), in buffers
+        e = np.subtract(y, y_d, out=self._e)
+        ed = np.subtract(y_dot, y_dot_d, out=self._ed)
+        rho1 = self.design.rho1(math.sqrt(float(e @ e)), math.sqrt(float(ed @ ed)))
+        mu1 = self.s1 * e
+        mu1 += ed
+        mu1 *= rho1
+        u = -self.kp * e
+        u -= self.kv * ed
+        u += boundary_layer(mu1, self.eps1, rho1)
+        return u

@@ -1,0 +1,43 @@
+"""Robust control law 1, quadratic Lyapunov function (PAPER-NOTES section 6, eq. 24-27).
+
+``u = -K z + p`` with ``z = [e, e_dot]``, ``K = [Kp, Kv]``; ``mu = B_bar^T P z rho_bar``;
+``p = -(mu / |mu|) rho_bar`` if ``|mu| > eps`` else ``-(mu / eps) rho_bar``. P solves
+``P A_bar + A_bar^T P = -Q`` once, in the design; ``rho_bar(e, e_dot)`` is the design's bound.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from stewartd.control.controllers.base import Controller, boundary_layer
+
+
+class RobustLyapunovController(Controller):
+    name = "robust-lyapunov"
+    needs_design = True
+
+    def __init__(self, rig, design=None):
+        super().__init__(rig, design)
+        if not design.assumption2:
+            raise ValueError(f"robust-lyapunov needs Assumption 2 (lambda_E < 1); the design "
+                             f"over {design.region} has lambda_E = {design.lambda_E:.3f}")
+        self.K = design.K
+        self.BtP = design.PB.T.copy()  # B_bar^T P (6, 12)
+        self.eps = rig.controller.eps
+        self._z = np.zeros(12)
+        self._e = self._z[:6]
+        self._ed = self._z[6:]
+
+    def _force(self, y, y_dot, y_d, y_dot_d, y_ddot_d):
+        z = self._z
+        np.subtract(y, y_d, out=self._e)
+        ed = np.subtract(y_dot, y_dot_d, out=self._ed)
+        rho_bar = self.design.rho_bar(math.sqrt(float(ed @ ed)))
+        mu = self.BtP @ z
+        mu *= rho_bar
+        u = self.K @ z
+        np.negative(u, out=u)
+        u += boundary_layer(mu, self.eps, rho_bar)
+        return u

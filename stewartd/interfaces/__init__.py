@@ -1,0 +1,8 @@
+"""The bytes between stewartd and its clients: length-prefixed msgpack framing with bounded
+parsing, the message models of the commands, the endpoints the daemon serves, the client,
+and the telemetry file format, its tap and its export.
+
+Knows nothing of the loop, the HAL or hydraulics: an endpoint hands validated commands to a
+handler and sends back what it returns. May import ``stewartd.errors`` (and ``numpy`` for
+telemetry).
+"""

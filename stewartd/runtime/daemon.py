@@ -1,0 +1,704 @@
+"""The daemon: the control loop on a clock, the command socket served in the loop's slack.
+
+Clocks:
+
+* ``realtime``: one thread. Each cycle wakes at an absolute deadline (``clock_nanosleep`` with
+  ``TIMER_ABSTIME`` on CLOCK_MONOTONIC through libc), runs :meth:`ControlLoop.cycle`, then
+  serves the socket with what is left of the period (bounded: ``CommandServer.poll(budget)``),
+  then sleeps to the next deadline. Overruns skip the missed cycles and keep the phase; they
+  are counted, and the supervisor faults a streak. SCHED_FIFO, ``mlockall`` and CPU affinity
+  are tried and what was granted is logged. The garbage collector is frozen and disabled in
+  the loop (everything the cycle needs is allocated before it starts).
+* ``lockstep``: the SIL board advances one period per cycle, as fast as the machine runs:
+  for tests and rehearsals, with the same cycle and the same socket.
+
+One thread means no GIL hand-off delays the loop (a second CPU-bound thread would cost up to
+the interpreter's 5 ms switch interval); the price is that a request is handled between
+cycles, with a per-cycle budget.
+
+systemd: READY=1 after the first good cycles (STANDBY reached), WATCHDOG=1 from the loop every
+half watchdog period, STOPPING=1 on SIGTERM, which parks the platform before exit.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import math
+import os
+import signal
+import socket
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+
+from stewartd.runtime import shm
+from stewartd.runtime.loop import STATE_CODES, ControlLoop, State
+from stewartd.runtime.loop import CommandRefused as LoopRefused
+from stewartd.interfaces.messages import CommandRefused, Encoded
+from stewartd.interfaces.unix_socket import CommandServer, Deferred
+from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected
+from stewartd.interfaces.recording import FIELDS, TelemetryValueError, make_header
+from stewartd.interfaces.tap import TelemetryTap, stream_rows
+
+log = structlog.get_logger("stewartd")
+
+CLOCK_MONOTONIC = 1
+TIMER_ABSTIME = 1
+_RELEASE_GUARD_NS = 400_000  # a release step only with this much of the period left
+_SERVE_BUDGET_S = 0.00015  # the most one cycle gives the socket (a request costs 30-250 us)
+_SERVE_SHARE = 0.25  # and at most this share of what is left of the period
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
+def sleep_until_ns(deadline_ns: int) -> None:
+    """Absolute sleep on CLOCK_MONOTONIC (restarted after a signal)."""
+    ts = _Timespec(deadline_ns // 1_000_000_000, deadline_ns % 1_000_000_000)
+    while _libc.clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ctypes.byref(ts), None) == 4:  # EINTR
+        pass
+
+
+def sd_notify(message: str) -> bool:
+    """Send a notification to systemd if NOTIFY_SOCKET is set (no dependency on libsystemd)."""
+    path = os.environ.get("NOTIFY_SOCKET")
+    if not path:
+        return False
+    if path.startswith("@"):
+        path = "\0" + path[1:]
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        try:
+            s.sendto(message.encode(), path)
+        except OSError:
+            return False
+    return True
+
+
+class Histogram:
+    """Fixed log-spaced bins from 1 us to 1 s: O(1) add, no allocation, percentiles."""
+
+    def __init__(self, lo_s: float = 1e-6, hi_s: float = 1.0, bins: int = 240):
+        self.edges = np.geomspace(lo_s, hi_s, bins + 1)
+        self.counts = np.zeros(bins + 2, dtype=np.int64)
+        self._k = bins / math.log(hi_s / lo_s)
+        self._lo = lo_s
+        self.n = 0
+        self.max = 0.0
+
+    def add(self, x: float) -> None:
+        if x <= self._lo:
+            i = 0
+        else:
+            i = min(int(math.log(x / self._lo) * self._k) + 1, len(self.counts) - 1)
+        self.counts[i] += 1
+        self.n += 1
+        if x > self.max:
+            self.max = x
+
+    def percentile(self, q: float) -> float:
+        if not self.n:
+            return 0.0
+        target = q / 100.0 * self.n
+        c = np.cumsum(self.counts)
+        i = int(np.searchsorted(c, target))
+        if i == 0:
+            return float(self._lo)
+        return float(self.edges[min(i, len(self.edges) - 1)])  # upper edge of the bin
+
+
+@dataclass
+class LoopStats:
+    compute: Histogram
+    lateness: Histogram
+    #: the socket's share of a period (CommandServer.poll, all clients): what clients cost
+    serve: Histogram = field(default_factory=Histogram)
+    missed_deadlines: int = 0
+    streak: int = 0
+    longest_streak: int = 0
+    cycles: int = 0
+
+    def as_dict(self) -> dict:
+        return {"cycles": self.cycles, "missed_deadlines": self.missed_deadlines,
+                "longest_overrun_streak": self.longest_streak,
+                "compute_p50_s": self.compute.percentile(50), "compute_p99_s": self.compute.percentile(99),
+                "compute_max_s": self.compute.max,
+                "lateness_p50_s": self.lateness.percentile(50), "lateness_p99_s": self.lateness.percentile(99),
+                "lateness_max_s": self.lateness.max,
+                "serve_p50_s": self.serve.percentile(50), "serve_p99_s": self.serve.percentile(99),
+                "serve_max_s": self.serve.max}
+
+
+_dma_latency_fd: int | None = None
+
+
+def try_realtime(priority: int, cpu: int | None) -> dict:
+    got = {}
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        got["sched"] = f"SCHED_FIFO {priority}"
+    except (PermissionError, OSError) as err:
+        got["sched"] = f"SCHED_OTHER ({err.strerror or err})"
+    try:
+        # MCL_ONFAULT: pages are locked as they are first touched, not populated when mapped:
+        # a plan or run record mapped from /dev/shm (megabytes) then costs a page fault per
+        # few cycles instead of locking and filling every page inside one cycle
+        MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+        if (_libc.mlockall(MCL_CURRENT) == 0  # what is mapped now: locked and populated
+                and _libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0):
+            got["mlockall"] = "current|future|onfault"
+        elif _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:  # kernels before 4.4
+            got["mlockall"] = "current|future"
+        else:
+            got["mlockall"] = f"refused ({os.strerror(ctypes.get_errno())})"
+    except AttributeError:
+        got["mlockall"] = "unavailable"
+    # glibc malloc: never give memory back to the kernel and never serve a large block by its
+    # own mmap. Under mlockall every page the heap gains is faulted, zeroed and locked, and
+    # every page it returns is unlocked and freed, inside whichever cycle allocates or frees
+    # (a 48 KB request, a status reply): a freed block now stays in the heap for the next one
+    # (the realtime wiki's "memory for real-time applications"; M_TRIM_THRESHOLD -1,
+    # M_MMAP_MAX -4)
+    try:
+        ok = _libc.mallopt(-1, 1 << 30) == 1 and _libc.mallopt(-4, 0) == 1
+        got["malloc"] = "no trim, no mmap" if ok else "mallopt refused"
+    except AttributeError:
+        got["malloc"] = "not glibc"
+    # PM QoS: no deep C-state while the daemon runs (what cyclictest does too): waking from
+    # one costs the cycle tens of microseconds and slows the first microseconds after it.
+    # The request holds while the file stays open (for the life of the process).
+    global _dma_latency_fd
+    try:
+        _dma_latency_fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(_dma_latency_fd, (0).to_bytes(4, "little"))
+        got["cpu_dma_latency"] = "0 us"
+    except OSError as err:
+        got["cpu_dma_latency"] = f"not set ({err.strerror})"
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            got["cpu"] = cpu
+        except OSError as err:
+            got["cpu"] = f"refused ({err.strerror})"
+    return got
+
+
+def _pose_si(pose) -> np.ndarray:
+    """A pose at the edge (m, m, m, deg, deg, deg) in SI (m and rad)."""
+    return np.array([*pose[:3], *(math.radians(a) for a in pose[3:])])
+
+
+@dataclass
+class Subscription:
+    decimation: int
+    end_cycle: int | None  # the first cycle no longer sent (None: until the client leaves)
+
+
+def open_server(rig, socket_path: str) -> CommandServer:
+    """The command socket with the limits and permissions of ``[daemon]``; taken before the
+    board is opened (``stewartd`` start-up), it answers ``starting`` until a :class:`Daemon`
+    takes it over. Raises ``ConfigError`` (an unknown user or group), ``SocketInUse``."""
+    from stewartd.rig.config import permitted_ids
+
+    d = rig.daemon
+    uids, gids = permitted_ids(rig, "daemon")
+    return CommandServer(socket_path, _starting, mode=d.socket_mode_bits, group=d.socket_group,
+                         permitted_uids=set(uids), permitted_gids=set(gids), **_limits(d))
+
+
+def _limits(d) -> dict:
+    """CommandServer's connection limits from ``[daemon]``."""
+    return {"max_clients": d.max_clients, "max_clients_per_uid": d.max_clients_per_uid,
+            "idle_timeout_s": d.idle_timeout_s, "frame_timeout_s": d.frame_timeout_s,
+            "lane_timeout_s": d.lane_timeout_s}
+
+
+def _starting(cmd, args, peer):
+    raise CommandRefused("starting", "stewartd is starting; try again in a moment")
+
+
+#: uploads one connection may hold (files) and their bytes in all
+MAX_UPLOADS_PER_CLIENT = 4
+
+
+@dataclass
+class _Upload:
+    path: str
+    fd: int
+    size: int = 0
+    final: bool = False
+
+
+class Daemon:
+    def __init__(self, rig, loop: ControlLoop, socket_path: str | CommandServer, clock: str = "realtime",
+                 config_text: str = ""):
+        self.rig = rig
+        self.loop = loop
+        self.clock = clock
+        self.config_text = config_text
+        self.period_s = 1.0 / rig.loop.rate_hz
+        self.stats = LoopStats(Histogram(), Histogram())
+        d = rig.daemon
+        self.server = (socket_path if isinstance(socket_path, CommandServer)
+                       else open_server(rig, socket_path))
+        self.server.set_handler(self.handle, on_internal_error=self._internal_error,
+                                on_disconnect=self._disconnected)
+        self.max_upload_bytes = d.max_upload_bytes
+        self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
+        self._status_cache: tuple | None = None  # (cycle, encoded status) of the last status
+        #: releases large mappings (plans, run records) a bounded piece a cycle, in the slack
+        self.releaser = getattr(loop.planner, "releaser", None) or shm.Releaser()
+        self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
+        self._stop = False
+        self._ready_sent = False
+        self._run = None  # the profile being run: scenario, progress, its record in /dev/shm
+        self.last_run: dict | None = None
+        wd = os.environ.get("WATCHDOG_USEC")
+        self._watchdog_every = max(1, int(int(wd) / 2e6 / self.period_s)) if wd else 0
+        # telemetry: one preallocated block, filled only while someone subscribes
+        self.tap = TelemetryTap(d.telemetry_block_cycles)
+        self.subscriptions: dict[int, Subscription] = {}
+        # log events: state changes, faults, a periodic summary (never one per cycle)
+        self._last_state = loop.state
+        self._last_fault = None
+        self._summary_every = max(1, int(round(d.summary_interval_s / self.period_s)))
+        self._waiting: dict[int, tuple] = {}  # plan ticket -> (deferred reply, command, run)
+        self._last_compute_s = 0.0
+        self._last_lateness_s = 0.0
+
+    def _internal_error(self, cmd, exc, peer) -> None:
+        try:
+            text = f"{type(exc).__name__}: {str(exc)[:500]}"
+        except Exception:  # noqa: BLE001 (an exception whose str() fails)
+            text = type(exc).__name__
+        log.error("internal_error", cmd=cmd, error=text, uid=peer.uid if peer else None,
+                  exc_info=exc)
+
+    def _disconnected(self, client_id: int) -> None:
+        """A connection is gone: its uploads go (removed off the loop) and its subscription."""
+        self.subscriptions.pop(client_id, None)
+        uploads = self._uploads.pop(client_id, None)
+        if uploads:
+            for up in uploads.values():
+                os.close(up.fd)
+            self.loop.planner.discard([up.path for up in uploads.values()])
+
+    def _status(self) -> dict:
+        loop = self.loop
+        out = loop.status()
+        out["loop"] = self.stats.as_dict()
+        out["run"] = ({"progress": self._run["k"] / self._run["n"], "scenario": self._run["name"],
+                       "summarising": self._run["summary"] is not None}
+                      if self._run is not None else None)
+        out["last_run"] = self.last_run
+        return out
+
+    def _upload(self, args, peer) -> dict:
+        """A piece of a file for a later ``run`` on this connection, kept in a spool file of the
+        daemon's own (in shared memory, beside the plans)."""
+        mine = self._uploads.setdefault(peer.client_id, {})
+        up = mine.get(args.name)
+        if up is None:
+            if len(mine) >= MAX_UPLOADS_PER_CLIENT:
+                raise CommandRefused("rejected", f"a connection may hold {MAX_UPLOADS_PER_CLIENT} "
+                                     "uploads", "args.name")
+            if args.offset != 0:
+                raise CommandRefused("bad_args", f"a new upload starts at offset 0, not {args.offset}",
+                                     "args.offset")
+            path = shm.new_path("upload", suffix=".bin")
+            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
+            up = mine[args.name] = _Upload(path, fd)
+        if up.final:
+            raise CommandRefused("rejected", f"upload {args.name[:60]!r} is complete already",
+                                 "args.name")
+        if args.offset != up.size:
+            raise CommandRefused("bad_args", f"upload {args.name[:60]!r} continues at offset "
+                                 f"{up.size}, not {args.offset}", "args.offset")
+        total = sum(u.size for u in mine.values()) + len(args.data)
+        if total > self.max_upload_bytes:
+            raise CommandRefused("rejected", f"uploads on one connection are limited to "
+                                 f"{self.max_upload_bytes} bytes (daemon.max_upload_bytes)",
+                                 "args.data")
+        if args.data:
+            os.write(up.fd, args.data)
+            up.size += len(args.data)
+        up.final = args.final
+        return {"name": args.name, "size": up.size, "final": up.final}
+
+    # -- commands from the socket ------------------------------------------------------------
+
+    def handle(self, cmd: str, args, peer) -> dict:
+        loop = self.loop
+        try:
+            if cmd == "status":
+                # one snapshot a cycle, encoded once: a flood of status costs the envelope
+                key = (self.stats.cycles, id(self.stats))
+                if self._status_cache is None or self._status_cache[0] != key:
+                    self._status_cache = (key, Encoded(self._status()))
+                return self._status_cache[1]
+            if cmd == "faults":
+                return {"faults": [f.as_dict() for f in loop.supervisor.history],
+                        "latched": loop.fault.as_dict() if loop.fault else None}
+            if cmd == "stats":
+                out = self.stats.as_dict()
+                if args.reset:
+                    old = self.stats  # the overrun streak is the supervisor's input: it stays
+                    self.stats = LoopStats(Histogram(), Histogram(), streak=old.streak)
+                    log.info("stats_reset", uid=peer.uid)
+                return out
+            if cmd == "subscribe":
+                return self._subscribe(args, peer)
+            if cmd == "upload":
+                return self._upload(args, peer)
+            if cmd == "setpoint":
+                loop.setpoint(_pose_si(args.pose))
+                return {"state": loop.state.value}  # streamed: no log event per setpoint
+            ticket = None
+            if cmd == "engage":
+                ticket = loop.engage()
+            elif cmd == "park":
+                ticket = loop.park()
+            elif cmd == "stop":
+                loop.stop()
+            elif cmd == "estop":
+                loop.estop()
+            elif cmd == "reset":
+                loop.reset()
+            elif cmd == "move":
+                ticket = loop.move(_pose_si(args.pose), args.duration_s)
+            elif cmd == "run":
+                return self._start_run(args, peer)
+            else:
+                raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
+        except LoopRefused as err:
+            raise CommandRefused("refused", str(err)) from None
+        except CommandRejected as err:
+            raise CommandRefused("rejected", str(err)) from None
+        except ValueError as err:  # trajectory refusals and the like: nothing moved
+            raise CommandRefused("rejected", str(err)) from None
+        log.info("command_accepted", cmd=cmd, uid=peer.uid, state=loop.state.value)
+        if ticket is not None:  # being planned off the loop's thread: the reply comes with the plan
+            return self._defer(ticket, cmd)
+        return {"state": loop.state.value}
+
+    def _defer(self, ticket: int, cmd: str, run=None) -> Deferred:
+        d = Deferred(ticket)
+        self._waiting[ticket] = (d, cmd, run)
+        return d
+
+    def _plans_answered(self) -> None:
+        """Reply to the commands whose plans came back in this cycle."""
+        loop = self.loop
+        if loop.planner_lost is not None:
+            log.error("planner_lost", reason=loop.planner_lost,
+                      effect="plans are made in the loop from now on (tens of ms each); restart the daemon")
+            loop.planner_lost = None
+        for ticket, ok, message, samples, duration_s, info in loop.plans_done:
+            entry = self._waiting.pop(ticket, None)
+            if entry is None:  # the loop's own segments (engage, park, a fault's fade or park)
+                if not ok and not message.startswith("cancelled"):
+                    log.error("plan_refused", reason=message, state=loop.state.value)
+                continue
+            d, cmd, run = entry
+            if ok and loop.trajectory is None:  # accepted, then cut short in the same cycle
+                ok, message = False, "cancelled before it started (stop, fault or reset)"
+            if ok and cmd in ("move", "run") and not self.server.is_connected(d.client_id):
+                # whoever asked left before the answer (Ctrl-C, a timeout): do not start
+                # moving for nobody; engage and park go on, they only bring it to rest
+                loop.stop()  # (nothing pending now: it adds no answer of its own)
+                log.info("command_abandoned", cmd=cmd, reason="the client left before the plan came back")
+                continue
+            if not ok:
+                log.info("command_refused", cmd=cmd, reason=message)
+                self.server.fail(d, "cancelled" if message.startswith("cancelled") else "rejected", message)
+                continue
+            if run is not None:
+                if info:
+                    run.update(info)
+                self._begin_run(run)
+                self.server.complete(d, {"state": self.loop.state.value, "samples": samples,
+                                         "duration_s": duration_s})
+            else:
+                self.server.complete(d, {"state": self.loop.state.value})
+        self.loop.plans_done.clear()
+
+    def _subscribe(self, args, peer) -> dict:
+        if peer.client_id not in self.subscriptions and len(self.subscriptions) >= self.rig.daemon.max_subscribers:
+            raise CommandRefused("too_many_subscribers", f"{len(self.subscriptions)} telemetry "
+                                 f"subscriptions already (daemon.max_subscribers)")
+        try:
+            rows = stream_rows(self.tap.block_cycles, args.decimation)
+        except TelemetryValueError as err:
+            raise CommandRefused("bad_args", str(err), "args.decimation") from None
+        if not self.subscriptions:
+            self.tap.i = 0  # the first block holds only cycles from now on
+        now = self.tap.blocks * self.tap.block_cycles + self.tap.i  # cycles the tap has stored
+        end = None if args.duration_s is None else now + int(math.ceil(args.duration_s / self.period_s))
+        self.subscriptions[peer.client_id] = Subscription(args.decimation, end)
+        self.server.mark_busy(peer.client_id, True)
+        meta = {"rig": self.rig.rig.name, "rate_hz": self.rig.loop.rate_hz,
+                "decimation": args.decimation, "clock": self.clock,
+                "state_codes": {s.value: c for s, c in STATE_CODES.items()},
+                "fault_bits": list(FAULT_CODES)}
+        log.info("subscribed", uid=peer.uid, decimation=args.decimation, duration_s=args.duration_s)
+        return {"header": make_header(self.config_text, meta, tuple(FIELDS), rows)}
+
+    def _publish(self) -> None:
+        """A telemetry block is full: push it to each subscription (decimated), end those
+        whose time is up, forget those whose client left."""
+        first = (self.tap.blocks - 1) * self.tap.block_cycles  # cycle index of the block's start
+        frames: dict[int, dict | None] = {}
+        for cid, sub in list(self.subscriptions.items()):
+            if sub.end_cycle is not None and first >= sub.end_cycle:
+                self.server.push(cid, {"telemetry_end": {"reason": "duration"}})
+                self.server.mark_busy(cid, False)
+                del self.subscriptions[cid]
+                continue
+            if sub.decimation not in frames:
+                frames[sub.decimation] = self.tap.frame(sub.decimation)
+            frame = frames[sub.decimation]
+            if frame is not None and not self.server.push(cid, {"telemetry": frame}):
+                del self.subscriptions[cid]  # gone (or dropped for not reading)
+
+    def _start_run(self, args, peer) -> dict | Deferred:
+        """Run a scenario's profile (its plant overrides and faults are for SIL runs of
+        ``stewartctl sim`` and are ignored here). Nothing of the request is parsed here: the
+        scenario text is parsed and checked, the profile built (from this connection's finished
+        uploads for a CSV) and planned, and a robust law designed for it, where plans are made
+        (``ProfileRecipe``); the reply comes with the plan."""
+        from stewartd.runtime.planner import ProfileRecipe
+
+        mine = self._uploads.get(peer.client_id, {})
+        taken = {name: up for name, up in mine.items() if up.final}
+        recipe = ProfileRecipe(args.scenario, self.rig.trajectory.ramp_s, args.duration_s,
+                               tuple(self.loop.pose_cmd.tolist()),
+                               tuple((name, up.path) for name, up in taken.items()))
+        # (refused at once if the loop is not at rest; the uploads stay for another try)
+        ticket = self.loop.run(recipe, redesign=True)
+        for name, up in taken.items():  # the plan has them now (and removes them)
+            os.close(up.fd)
+            del mine[name]
+        log.info("command_accepted", cmd="run", uid=peer.uid, duration_s=args.duration_s)
+        run = {"name": "request", "excited_axes": {}, "duration_s": args.duration_s}
+        if ticket is not None:
+            self.last_run = None
+            return self._defer(ticket, "run", run)
+        run.update(self.loop.last_plan_info or {})
+        self._begin_run(run)
+        traj = self.loop.trajectory
+        return {"state": self.loop.state.value, "samples": len(traj), "duration_s": float(traj.t_s[-1])}
+
+    def _begin_run(self, run: dict) -> None:
+        """The profile starts: its record (t, command, measurement) goes to a file in shared
+        memory, mapped (nothing allocated or touched now), summarised by the planner at the end."""
+        from stewartd.runtime.planner import run_record
+
+        traj = self.loop.trajectory
+        n = len(traj)
+        path, rec = run_record(n)
+        self._run = {**run, "k": 0, "n": n, "t": traj.t_s, "path": path, "rec": rec,
+                     "table": rec.array, "summary": None, "releasing": False}
+        self.last_run = None
+        log.info("run_started", scenario=run["name"], duration_s=run["duration_s"],
+                 design=self.loop.controller.design.summary()["region"] if self.loop.controller.design else None)
+
+    def _record_run(self) -> None:
+        r = self._run
+        if r["releasing"]:  # the record is being unmapped, a piece a cycle
+            return
+        if r["summary"] is not None:  # finished: waiting for the planner's summary
+            try:
+                got = self.loop.planner.poll_summary()
+            except ValueError as err:  # the planning process died: no summary, say why
+                got = (r["summary"], {"scenario": r["name"], "axes": {}, "note": str(err)})
+            if got is not None and got[0] == r["summary"]:
+                self.last_run = got[1]
+                self._run = None
+                log.info("run_finished", scenario=r["name"], state=self.loop.state.value,
+                         completed=got[1].get("completed"))
+            return
+        k = r["k"]
+        if k < r["n"]:
+            row = r["table"][k]
+            row[0] = r["t"][k]
+            row[1:7] = self.loop.pose_cmd
+            row[7:13] = self.loop.pose_meas
+            r["k"] = k + 1
+        if r["k"] >= r["n"] or not self.loop.busy:
+            # Unmapping a record of tens of MB of locked pages in one go cost 5-8 ms in the
+            # cycle (and the plan's 178 MB, 40-65 ms): the releaser does it a piece a cycle, and
+            # the summary is asked for once it is closed here (so that the planning process,
+            # not this one, frees the file's pages when it is done with it)
+            r["table"] = r["t"] = None
+            r["releasing"] = True
+            self.releaser.add(r.pop("rec"), on_closed=lambda _m, r=r: self._ask_summary(r))
+
+    def _ask_summary(self, r: dict) -> None:
+        r["releasing"] = False
+        try:
+            r["summary"] = self.loop.planner.summarise(r["path"], r["k"], r["name"], r["excited_axes"],
+                                                       r["duration_s"], r["k"] >= r["n"])
+        except ValueError as err:
+            self.last_run = {"scenario": r["name"], "axes": {}, "note": str(err)}
+            if self._run is r:
+                self._run = None
+
+    def request_stop(self, *_):
+        self._stop = True
+
+    def _at_rest(self) -> bool:
+        """Nothing under control any more: valves at null (OFF, STANDBY, ESTOP, a stopped or
+        parked fault)."""
+        loop = self.loop
+        return (loop.state in (State.OFF, State.STANDBY, State.ESTOP)
+                or (loop.state is State.FAULT and not loop.regulating_fault))
+
+    def _parking_now(self) -> bool:
+        """On its way to the settled pose (a park, or a fault's park)."""
+        loop = self.loop
+        return loop.busy and (loop.state is State.PARKING
+                              or (loop.state is State.FAULT and loop._after is State.STANDBY))
+
+    # -- the clock ------------------------------------------------------------------------------
+
+    def _after_cycle(self) -> None:
+        loop = self.loop
+        if loop.plans_done:
+            self._plans_answered()
+        if self.subscriptions:
+            y_sp = loop._y_sp if loop._y_sp is not None else loop.y_m
+            if self.tap.store(loop.t_s, STATE_CODES[loop.state], self._last_compute_s,
+                              self._last_lateness_s, loop.fault_mask, loop.pose_cmd, y_sp,
+                              loop.y_m, loop.y_dot, loop.pose_meas, loop.volts, loop.pressures_pa):
+                self._publish()
+        if self._run is not None:
+            self._record_run()
+        if loop.state is not self._last_state:
+            log.info("state", state=loop.state.value, previous=self._last_state.value, t_s=round(loop.t_s, 3))
+            self._last_state = loop.state
+        hist = loop.supervisor.history
+        if hist and hist[-1] is not self._last_fault:
+            f = hist[-1]
+            self._last_fault = f
+            log.warning("fault", code=f.code, reaction=f.reaction.name.lower(), message=f.message,
+                        t_s=round(f.time_s, 3), state=loop.state.value)
+        if self.stats.cycles % self._summary_every == 0:
+            log.info("summary", state=loop.state.value, clients=len(self.server.peers),
+                     subscriptions=len(self.subscriptions), **self.stats.as_dict())
+        if not self._ready_sent and self.loop.state is State.STANDBY:
+            self._ready_sent = True
+            sd_notify("READY=1")
+            log.info("ready", state=self.loop.state.value)
+        if self._watchdog_every and self.stats.cycles % self._watchdog_every == 0:
+            sd_notify("WATCHDOG=1")
+
+    def run(self, max_cycles: int | None = None) -> int:
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+        got = try_realtime(self.priority, self.cpu) if self.clock == "realtime" else {}
+        log.info("loop_started", clock=self.clock, rate_hz=self.rig.loop.rate_hz, **got)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        period_ns = int(round(self.period_s * 1e9))
+        board = self.loop.board
+        st = self.stats
+        next_ns = time.monotonic_ns()
+        parking = False
+        next_try = 0
+        attempts = 0
+        try:
+            while True:
+                if self._stop:
+                    if not parking:
+                        parking = True
+                        sd_notify("STOPPING=1")
+                        log.info("stopping", state=self.loop.state.value)
+                    if self._at_rest():
+                        log.info("stopped_at_rest", state=self.loop.state.value, park_attempts=attempts)
+                        break
+                    if st.cycles >= next_try and not self._parking_now():
+                        # bring it to rest; if that cannot start, hold and try again each second
+                        attempts += 1
+                        next_try = st.cycles + int(self.rig.loop.rate_hz)
+                        try:
+                            if self.loop.state in (State.ENGAGED, State.ENGAGING):
+                                self.loop.park()
+                            elif self.loop.regulating_fault:  # a hold or a fade: park it too
+                                self.loop.park_from_fault()
+                            log.info("park_on_stop", attempt=attempts, state=self.loop.state.value)
+                        except (LoopRefused, ValueError) as err:
+                            log.error("park_on_stop_refused", attempt=attempts, reason=str(err),
+                                      effect="holding; trying again in 1 s")
+                if max_cycles is not None and st.cycles >= max_cycles:
+                    break
+                wake = time.monotonic_ns()
+                lateness = (wake - next_ns) / 1e9 if self.clock == "realtime" else 0.0
+                t0 = time.perf_counter()
+                self.loop.cycle(lateness, st.streak)
+                compute = time.perf_counter() - t0
+                st.compute.add(compute)
+                st.lateness.add(max(lateness, 0.0))
+                st.cycles += 1
+                self._last_compute_s, self._last_lateness_s = compute, lateness
+                if self.clock == "lockstep":
+                    board.advance(self.period_s)
+                    self.server.poll(0.0002)
+                    self._after_cycle()
+                    if len(self.releaser):
+                        self.releaser.step(shm.DEFAULT_STEP_BYTES)
+                    st = self.stats  # a stats reset replaces it
+                    continue
+                next_ns += period_ns
+                now = time.monotonic_ns()
+                slack = (next_ns - now) / 1e9
+                if slack > 0.0002:  # the socket gets a share of the slack, never all of it
+                    st.serve.add(self.server.poll(min(_SERVE_SHARE * slack, _SERVE_BUDGET_S)).elapsed_s)
+                if hasattr(board, "advance"):
+                    board.advance(self.period_s)  # the simulated rig runs in real time too
+                self._after_cycle()
+                # one bounded piece of a large release (p99 ~150 us) when the slack allows it
+                if len(self.releaser) and time.monotonic_ns() < next_ns - _RELEASE_GUARD_NS:
+                    self.releaser.step(shm.DEFAULT_STEP_BYTES)
+                st = self.stats  # a stats reset replaces it
+                now = time.monotonic_ns()
+                if now > next_ns:
+                    skipped = (now - next_ns) // period_ns + 1
+                    st.missed_deadlines += int(skipped)
+                    st.streak += int(skipped)
+                    st.longest_streak = max(st.longest_streak, st.streak)
+                    next_ns += skipped * period_ns
+                else:
+                    st.streak = 0
+                sleep_until_ns(next_ns)
+        finally:
+            gc.enable()
+            self.loop.planner.close()
+            if self._run is not None:  # a run cut short by the exit: its record goes too
+                rec = self._run.pop("rec", None)
+                self._run["table"] = self._run["t"] = None
+                if rec is not None:
+                    rec.close()
+                try:
+                    os.unlink(self._run["path"])
+                except (OSError, KeyError):
+                    pass
+            self.releaser.close()  # what is left, at once: the loop has stopped
+            for uploads in self._uploads.values():
+                for up in uploads.values():
+                    os.close(up.fd)
+                    try:
+                        os.unlink(up.path)
+                    except OSError:
+                        pass
+            self.server.close()
+            board.close()
+            log.info("loop_stopped", state=self.loop.state.value, **self.stats.as_dict())
+        return 0

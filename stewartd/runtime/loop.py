@@ -1,0 +1,665 @@
+"""The control loop's cycle and state machine, independent of the clock.
+
+One cycle (:meth:`ControlLoop.cycle`): read the board -> leg lengths and pressures -> velocity
+estimate -> forward kinematics for monitoring (warm-started) -> setpoint of the state (rate
+limited by the supervisor) -> supervisor checks -> controller -> write the board. The clock
+that calls it lives outside: ``lockstep`` advances the SIL board one period per cycle (tests,
+``stewartctl sim``), ``realtime`` sleeps to absolute deadlines (the daemon).
+
+States::
+
+    OFF --(first good cycles)--> STANDBY --engage--> ENGAGING --(at neutral)--> ENGAGED
+    ENGAGED --park--> PARKING --(settled)--> STANDBY
+    any --fault--> FAULT (latched; hold, park or stop as the fault says)
+    any --estop--> ESTOP (valves null, dump open at once)
+    FAULT / ESTOP --reset (cause gone)--> STANDBY
+
+Transitions happen only by command or by the supervisor; an illegal command raises
+:class:`CommandRefused` with the state and the reason. In OFF, STANDBY, ESTOP and a stopped
+FAULT the valves are at null.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from stewartd.control.channels import ChannelMap
+from stewartd.errors import StewartdError
+from stewartd.control.estimator import VelocityEstimator
+from stewartd.rig.kinematics import inverse
+from stewartd.runtime.supervisor import (FAULT_CODES, CommandRejected, Fault, Reaction, Supervisor,
+                                 check_move, make_fault)
+from stewartd.runtime.planner import InlinePlanner, PlanRefused
+from stewartd.control.trajectory import LegTrajectory, Profile, smoothstep
+
+if TYPE_CHECKING:
+    from stewartd.rig.config import RigConfig
+
+
+class State(str, Enum):
+    OFF = "OFF"
+    STANDBY = "STANDBY"
+    ENGAGING = "ENGAGING"
+    ENGAGED = "ENGAGED"
+    PARKING = "PARKING"
+    FAULT = "FAULT"
+    ESTOP = "ESTOP"
+
+
+STATE_CODES = {s: i for i, s in enumerate(State)}
+#: a plan not back after this long is given up (a hung or starved planning process): the
+#: command is refused and the platform holds
+PLAN_TIMEOUT_S = 30.0
+# the cycle's state tests: identity against module constants (an Enum attribute lookup costs
+# about 0.1 us, a membership test in a tuple of str-Enum members 0.3 us)
+_OFF, _STANDBY, _ENGAGING, _ENGAGED = State.OFF, State.STANDBY, State.ENGAGING, State.ENGAGED
+_PARKING, _FAULT, _ESTOP = State.PARKING, State.FAULT, State.ESTOP
+_STOP = Reaction.STOP
+_FAULT_BITS = {code: i for i, code in enumerate(FAULT_CODES)}
+
+
+class CommandRefused(StewartdError, RuntimeError):
+    """An operator command that does not fit the current state (or the supervisor)."""
+
+    def __init__(self, state: State, reason: str):
+        self.state = state
+        super().__init__(f"refused in state {state.value}: {reason}")
+
+
+class MoveProfile(Profile):
+    """From pose a to pose b with a quintic smoothstep over ``duration_s`` (C2: starts and
+    ends at rest)."""
+
+    def __init__(self, a, b, duration_s: float):
+        self.a = np.asarray(a, dtype=float)
+        self.b = np.asarray(b, dtype=float)
+        self._duration_s = float(duration_s)
+
+    def _evaluate(self, t):
+        s, ds, dds = smoothstep(t / self._duration_s)
+        d = self.b - self.a
+        T = self._duration_s
+        return (self.a + np.outer(s, d), np.outer(ds / T, d), np.outer(dds / T**2, d))
+
+
+class LiveMove:
+    """The loop's own moves (engage, park, a fault's fade or park): a quintic smoothstep from
+    pose ``a`` to pose ``b`` over ``duration_s``, evaluated in the cycle that follows it (one
+    ``jacobian_and_derivative``, about 30 us) rather than sampled in advance. So these moves
+    never wait for the planning process: the platform can be brought to rest whatever state
+    the planner is in. Sample ``k`` is at ``k / rate_hz`` (the last at ``duration_s``), as
+    :func:`stewartd.control.trajectory.sample` would sample the same :class:`MoveProfile`.
+
+    :meth:`check` refuses a move that would bring a leg within the cushion margin or exceed the
+    leg speed limit (the checks the planner made for these moves), on a coarse sampling of
+    the path: the quintic's speed peaks smoothly mid-move, so 65 points see it within 0.1 %.
+    """
+
+    __slots__ = ("a", "b", "d", "duration_s", "rate_hz", "n", "y_end", "_solver")
+
+    def __init__(self, rig: "RigConfig", a, b, duration_s: float):
+        from stewartd.control.trajectory import sample_times
+
+        self.a = np.array(a, dtype=float)
+        self.b = np.array(b, dtype=float)
+        self.d = self.b - self.a
+        self.duration_s = float(duration_s)
+        self.rate_hz = float(rig.loop.rate_hz)
+        self.n = len(sample_times(self.duration_s, self.rate_hz))
+        self._solver = rig.solver
+        self.y_end = self._solver.inverse(self.b)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def check(self, rig: "RigConfig") -> None:
+        """Raise ``ValueError`` (saying which limit) when the move may not be made."""
+        from stewartd.rig.kinematics import inverse_many, jacobian_many
+
+        if not (np.all(np.isfinite(self.d)) and math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError("the move is not finite")
+        s, ds, _ = smoothstep(np.linspace(0.0, 1.0, 65))
+        poses = self.a + np.outer(s, self.d)
+        y = inverse_many(rig, poses)
+        m = rig.supervisor.cushion_margin_m
+        lo, hi = rig.legs.min_length_m + m, rig.legs.max_length_m - m
+        if not np.all(np.isfinite(y)) or y.min() < lo or y.max() > hi:
+            raise ValueError("the move would bring a leg within the cushion margin")
+        speed = np.abs(np.einsum("nij,nj->ni", jacobian_many(rig, poses),
+                                 np.outer(ds / self.duration_s, self.d)))
+        if speed.max() > rig.workspace.max_leg_speed_m_s * 1.001:
+            raise ValueError("the move would exceed the leg speed limit")
+
+    def at(self, k: int):
+        """(y_d, yd_d, ydd_d, pose) of sample ``k``."""
+        T = self.duration_s
+        t = k / self.rate_hz if k < self.n - 1 else T
+        x = t / T
+        if x >= 1.0:
+            x = 1.0
+        x2 = x * x
+        S = min(x2 * x * (10.0 + x * (-15.0 + 6.0 * x)), 1.0)
+        dS = 30.0 * x2 * (1.0 - x) ** 2 / T
+        ddS = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / (T * T)
+        d = self.d
+        pose = self.a + S * d
+        rate = dS * d
+        y, J, Jd = self._solver.jacobian_and_derivative(pose, rate)
+        return y, J @ rate, J @ (ddS * d) + Jd @ rate, pose
+
+
+def settled_pose(rig: "RigConfig") -> np.ndarray:
+    """The parked pose: level, centred, each leg 5 mm above the supervisor's cushion margin."""
+    target = rig.legs.min_length_m + rig.supervisor.cushion_margin_m + 0.005
+    lo, hi = -rig.neutral_height_m * 0.9, 0.0
+    for _ in range(60):  # bisection on heave: leg length grows with heave
+        mid = 0.5 * (lo + hi)
+        if inverse(rig, [0, 0, mid, 0, 0, 0])[0] < target:
+            lo = mid
+        else:
+            hi = mid
+    return np.array([0.0, 0.0, 0.5 * (lo + hi), 0.0, 0.0, 0.0])
+
+
+@dataclass
+class CycleOutput:
+    volts: np.ndarray
+    dump_open: bool
+
+
+class ControlLoop:
+    """The cycle and the states; ``cycle(t_s, lateness_s, missed_streak)`` once per period."""
+
+    def __init__(self, rig: "RigConfig", board, controller, estimator: VelocityEstimator | None = None,
+                 supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
+                 planner=None, transfer_controller=None):
+        self.rig = rig
+        self.board = board
+        self.controller = controller
+        self._standing = controller  # the law with its standing design (a run may bring its own)
+        self.planner_lost: str | None = None
+        self._up = False  # reached neutral by an engage (a transfer law stays in charge until then)
+        #: the law for ENGAGING, PARKING and a fault's fade or park, when the configured law
+        #: cannot be designed over the path between the settled pose and neutral (None: the
+        #: configured law does everything)
+        self.transfer_controller = transfer_controller
+        self._active = controller
+        self.planner = planner or InlinePlanner(rig)
+        #: the plan being waited for: (ticket, after, profile, design_for)
+        self._pending: tuple | None = None
+        self._pending_cycles = 0
+        self._plan_timeout_cycles = int(PLAN_TIMEOUT_S * rig.loop.rate_hz)
+        #: answers to plans (ticket, ok, message, samples, duration_s), for the daemon's replies
+        #: (ticket, ok, message, samples, duration_s, info): info is a run's scenario (name,
+        #: excited_axes, duration_s) or None
+        self.plans_done: list[tuple[int, bool, str, int, float, dict | None]] = []
+        self.last_plan_info: dict | None = None  #: info of the last plan taken
+        self.dt_s = 1.0 / rig.loop.rate_hz
+        self.estimator = estimator or VelocityEstimator(rig, self.dt_s)
+        self.supervisor = supervisor or Supervisor(rig, self.dt_s)
+        self.channels = ChannelMap(rig)
+        self.state = State.OFF
+        self.fault: Fault | None = None
+        self.settled = settled_pose(rig)
+        self.neutral = np.zeros(6)
+        self._good_needed = good_cycles_to_standby
+        self._good = 0
+        self._traj: LegTrajectory | None = None
+        self._k = 0
+        self._after: State | None = None  # state to enter when the segment ends
+        self._hold_y: np.ndarray | None = None
+        self._y_sp: np.ndarray | None = None  # last setpoint (for rate limiting)
+        self.pose_cmd = self.settled.copy()
+        self.pose_meas = self.settled.copy()
+        self.y_m = np.zeros(6)
+        self.y_dot = np.zeros(6)
+        self.pressures_pa = np.zeros(14)
+        self.volts = np.zeros(6)
+        self.dump_open = False
+        self.cycles = 0
+        self.t_s = 0.0
+        self._zero = np.zeros(6)
+        self._fk_guess = self.settled.copy()
+        self.streaming = False  # a host streams setpoints: it is watched (fade when it goes quiet)
+        self._parked_in_fault = False
+        self._y_stream = np.zeros(6)
+        self._max_setpoint_jump_m = rig.supervisor.max_setpoint_jump_m
+
+    # -- commands --------------------------------------------------------------------------
+
+    def _segment(self, profile: Profile, after: State, internal: bool = False,
+                 redesign: bool = False) -> int | None:
+        """Follow ``profile``: the loop's own engage, park and fade (``internal``) as a
+        :class:`LiveMove`, checked now; an operator's motion checked in full by
+        :func:`stewartd.runtime.planner.plan_segment`. With the inline
+        planner it is planned now (a refusal raises) and followed from the next cycle, and None
+        is returned. With the planning process the request goes out and its ticket is returned:
+        the loop holds where it is until the answer comes (:meth:`_take_plan`), and the answer
+        lands in :attr:`plans_done`. ``redesign``: the robust law gets bounds for this profile."""
+        if internal:  # the loop's own moves: followed live, never planned (LiveMove)
+            move = LiveMove(self.rig, profile.a, profile.b, profile.duration_s)
+            try:
+                move.check(self.rig)
+            except ValueError as err:
+                raise CommandRefused(self.state, str(err)) from None
+            self._cancel("replaced by a new motion")
+            self._traj, self._k, self._after = move, 0, after
+            return None
+        design_for = self._standing.name if redesign and self._standing.needs_design else None
+        try:
+            ticket = self.planner.submit(profile, design_for)
+        except PlanRefused as err:  # the planning process is gone: plan here from now on
+            self._planner_lost(str(err))
+            ticket = self.planner.submit(profile, design_for)
+        self._cancel("replaced by a new motion")
+        self._pending = (ticket, after, profile, design_for)
+        self._pending_cycles = 0
+        self._traj = None
+        if self.planner.inline:
+            result = self.planner.poll()
+            if result.error is not None:
+                self._pending = None
+                raise PlanRefused(result.error)
+            self._take_plan(result)
+            self.plans_done.clear()  # answered by the call itself
+            return None
+        return ticket
+
+    def _cancel(self, reason: str) -> None:
+        """Drop the plan being waited for; its command is answered as cancelled."""
+        if self._pending is not None:
+            self.plans_done.append((self._pending[0], False, f"cancelled: {reason}", 0, 0.0, None))
+            self._pending = None
+        self._end_segment()
+
+    def _end_segment(self) -> None:
+        """A segment ended or was cut short: the law goes back to its standing design."""
+        self.controller = self._standing
+
+    def _planner_lost(self, why: str) -> None:
+        """The planning process died: plan inline from now on (a plan then stalls the loop for
+        tens of milliseconds, which beats not being able to park), and say so."""
+        self.planner = InlinePlanner(self.rig)
+        self.planner_lost = why
+
+    def _refused(self, ticket: int, error: str) -> None:
+        self.plans_done.append((ticket, False, error, 0, 0.0, None))
+        if self.state is State.ENGAGING:
+            self.state = State.STANDBY
+        elif self.state is State.PARKING:
+            self.state = State.ENGAGED  # holding where it is
+        # in FAULT: the fault's fade or park cannot be planned; it holds (the daemon logs it)
+
+    def _take_plan(self, result) -> None:
+        """Apply a planner's answer: follow the trajectory, or stay holding if it was refused
+        (an engage that cannot be planned goes back to STANDBY; nothing moved)."""
+        if self._pending is None or result.ticket != self._pending[0]:
+            return  # an answer to a request that a stop, a fault or a reset cancelled
+        ticket, after = self._pending[:2]
+        self._pending = None
+        if result.error is not None:
+            self._refused(ticket, result.error)
+            return
+        if result.design is not None:
+            self.controller = type(self._standing)(self.rig, result.design)
+        self._traj, self._k, self._after = result.traj, 0, after
+        self.last_plan_info = result.info
+        self.plans_done.append((ticket, True, "", len(result.traj), float(result.traj.t_s[-1]),
+                                result.info))
+
+    def transfer_time_s(self, a, b) -> float:
+        """Time for a quintic move from pose a to pose b that the hydraulics can follow: no leg
+        faster than the workspace's leg speed limit, and the oil for all six legs within 80 %
+        of the pump's flow at the move's peak (the quintic peaks at 1.875x its mean speed)."""
+        h = self.rig.hydraulics
+        dy = np.abs(inverse(self.rig, b) - inverse(self.rig, a))
+        t_speed = 1.875 * dy.max() / self.rig.workspace.max_leg_speed_m_s
+        t_pump = 1.875 * float(dy.sum()) * h.piston_area_m2 / (0.8 * h.pump_flow_m3_s)
+        return max(self.rig.supervisor.engage_s, t_speed, t_pump)
+
+    def _current_pose_cmd(self) -> np.ndarray:
+        return self.pose_cmd.copy()
+
+    def engage(self) -> int | None:
+        if self.state is not State.STANDBY:
+            raise CommandRefused(self.state, "engage needs STANDBY")
+        self._y_sp = self.y_m.copy()
+        self._hold_here()  # while the rise is planned
+        start = self.pose_meas.copy() if np.all(np.isfinite(self.pose_meas)) else self.settled
+        self.pose_cmd[:] = start  # the command while the rise is planned: where it is
+        ticket = self._segment(MoveProfile(start, self.neutral, self.transfer_time_s(start, self.neutral)),
+                               State.ENGAGED, internal=True)
+        self.supervisor.reset_timers()
+        self.supervisor.host_seen()
+        self.state = State.ENGAGING
+        return ticket
+
+    def park(self) -> int | None:
+        if self.state not in (State.ENGAGED, State.ENGAGING):
+            raise CommandRefused(self.state, "park needs ENGAGED or ENGAGING")
+        return self._start_park()
+
+    def _start_park(self) -> int | None:
+        a = self._current_pose_cmd()
+        self._hold_here()
+        self._up = False
+        ticket = self._segment(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
+                               State.STANDBY, internal=True)
+        if self.state is not State.FAULT:
+            self.state = State.PARKING
+        self.streaming = False
+        return ticket
+
+    @property
+    def regulating_fault(self) -> bool:
+        """Latched in a fault whose reaction keeps the platform under control (hold, park, a
+        fade), and not yet parked."""
+        return (self.state is State.FAULT and self.fault is not None
+                and self.fault.reaction < Reaction.STOP and not self._parked_in_fault)
+
+    def park_from_fault(self) -> int | None:
+        """Shutting down in a regulating fault: park (a fault's park already under way goes
+        on). The fault stays latched; parked, the valves go to null."""
+        if not self.regulating_fault:
+            raise CommandRefused(self.state, "nothing under control to park")
+        if self.busy and self._after is State.STANDBY:
+            return None
+        self._cancel("the daemon stops: parking")
+        return self._start_park()
+
+    def _hold_here(self) -> None:
+        """Hold the present setpoint (a motion cut short stays where it had got to)."""
+        self._hold_y = self._y_sp.copy() if self._y_sp is not None else self.y_m.copy()
+
+    def stop(self) -> None:
+        """Controlled stop: cancel the motion and hold the present setpoint."""
+        if self.state not in (State.ENGAGED, State.ENGAGING, State.PARKING):
+            raise CommandRefused(self.state, "nothing is moving")
+        self._traj = None
+        self._cancel("stopped")
+        self._hold_here()
+        self.streaming = False
+        self.state = State.ENGAGED  # holding is engaged (a stopped park no longer waits forever)
+
+    def estop(self) -> None:
+        self._traj = None
+        self._cancel("emergency stop")
+        self._up = False
+        self.streaming = False
+        self.state = State.ESTOP
+        self.dump_open = True
+
+    def reset(self) -> None:
+        if self.state not in (State.FAULT, State.ESTOP):
+            raise CommandRefused(self.state, "reset clears FAULT or ESTOP")
+        if self.fault is not None and self.fault.reaction >= Reaction.STOP and self._cause_present():
+            raise CommandRefused(self.state, f"the cause is still there: {self.fault.message}")
+        regulating = self.regulating_fault
+        if regulating and self.busy:
+            raise CommandRefused(self.state, "the platform is still on its way after the fault "
+                                 "(fading or parking); reset when it has arrived")
+        self.fault = None
+        self.dump_open = False
+        self._traj = None
+        self._cancel("reset")
+        self._parked_in_fault = False
+        self._good = 0
+        self.streaming = False
+        self.supervisor.reset_timers()
+        if regulating:
+            # held (or faded to neutral) under control all along: keep holding, engaged
+            self._hold_here()
+            self.state = State.ENGAGED
+        else:
+            self._hold_y = None
+            self._up = False
+            self.state = State.OFF  # valves null; back to STANDBY after good cycles
+
+    def move(self, pose, duration_s: float) -> int | None:
+        if self.state is not State.ENGAGED or self.busy:
+            raise CommandRefused(self.state, "move needs ENGAGED and at rest")
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise CommandRefused(self.state, f"duration must be a positive time, got {duration_s!r}")
+        check_move(self.rig, pose)
+        self._hold_here()
+        ticket = self._segment(MoveProfile(self._current_pose_cmd(), pose, duration_s), State.ENGAGED)
+        self.streaming = False
+        self.supervisor.host_seen()
+        return ticket
+
+    def setpoint(self, pose) -> None:
+        """A streamed host setpoint (motion cueing at the host's rate): the platform follows it,
+        rate limited in leg space by the supervisor. From the first one the host is watched: if
+        it falls silent for ``supervisor.host_timeout_s`` the platform fades to neutral (fault
+        ``host_timeout``), it never holds the last command. A setpoint that leaves the
+        workspace, moves a leg more than ``supervisor.max_setpoint_jump_m`` from the present
+        (rate-limited) command, or steps the pose more than half the divergence limits from
+        the measured pose, is refused and changes nothing."""
+        if self.state is not State.ENGAGED or self.busy:
+            raise CommandRefused(self.state, "setpoints need ENGAGED and no move or profile running")
+        check_move(self.rig, pose)
+        y = self.rig.solver.inverse(pose)
+        # measured from where the platform is commanded now (the rate-limited setpoint), not
+        # from the last target: a burst of steps cannot run ahead of the platform
+        ref = self._y_sp if self._y_sp is not None else self.y_m
+        jump = float(np.abs(y - ref).max())
+        if jump > self._max_setpoint_jump_m:
+            raise CommandRejected(f"setpoint refused: it moves a leg {jump * 1e3:.1f} mm at once "
+                                  f"(limit {self._max_setpoint_jump_m * 1e3:.1f} mm); stream "
+                                  "smaller steps or use move")
+        # and the pose itself may step at most half the divergence limits (else the supervisor
+        # would see a fault in the distance between the target and the platform)
+        lim = self.supervisor.limits
+        d = np.abs(np.asarray(pose, dtype=float) - self.pose_meas)
+        if float(d[:3].max()) > 0.5 * lim.divergence_m or float(d[3:].max()) > 0.5 * lim.divergence_rad:
+            raise CommandRejected(
+                f"setpoint refused: {float(d[:3].max()) * 1e3:.1f} mm / {math.degrees(float(d[3:].max())):.2f} deg "
+                f"from the platform's pose (limit {0.5 * lim.divergence_m * 1e3:.1f} mm / "
+                f"{0.5 * math.degrees(lim.divergence_rad):.2f} deg a step); stream smaller steps or use move")
+        self._y_stream[:] = y
+        self._hold_y = self._y_stream
+        self.pose_cmd[:] = pose
+        self.streaming = True
+        self.supervisor.host_seen()
+
+    def run(self, profile: Profile, redesign: bool = False) -> int | None:
+        """Follow a whole profile (it must start where the platform is commanded: neutral).
+        ``redesign``: a robust law gets its bounds for this profile before it starts (what
+        ``stewartctl sim`` does), else it keeps its design."""
+        if self.state is not State.ENGAGED or self.busy:
+            raise CommandRefused(self.state, "run needs ENGAGED and at rest")
+        if isinstance(profile, Profile):  # (a ProfileRecipe is built and checked by the planner)
+            start = profile.evaluate(np.array([0.0]))[0][0]
+            if np.abs(start - self._current_pose_cmd()).max() > 1e-6:
+                raise CommandRefused(self.state, "the profile must start at the commanded pose (neutral)")
+        self._hold_here()
+        ticket = self._segment(profile, State.ENGAGED, redesign=redesign)
+        self.streaming = False
+        self.supervisor.host_seen()
+        return ticket
+
+    @property
+    def busy(self) -> bool:
+        """Following a segment, or waiting for one to be planned."""
+        return self._traj is not None or self._pending is not None
+
+    @property
+    def trajectory(self) -> LegTrajectory | None:
+        """The segment being followed (None when holding or while planning)."""
+        return self._traj
+
+    # -- the cycle ---------------------------------------------------------------------------
+
+    def _cause_present(self) -> bool:
+        return bool(self.supervisor.railed(self.board.read().volts).any())
+
+    def _latch(self, fault: Fault) -> None:
+        if self.state is State.ESTOP:
+            return
+        self._parked_in_fault = False
+        if self.fault is None or fault.reaction > self.fault.reaction:
+            self.fault = fault
+        self.state = State.FAULT
+        self.streaming = False
+        if fault.reaction == Reaction.ESTOP:
+            self.estop()
+        elif fault.reaction == Reaction.STOP:
+            self._traj = None
+            self._cancel(f"fault {fault.code}")
+        elif fault.code == "host_timeout":
+            a = self._current_pose_cmd()
+            self._hold_here()
+            self._segment_safe(MoveProfile(a, self.neutral, self.transfer_time_s(a, self.neutral)), State.FAULT)
+        elif fault.reaction == Reaction.PARK or fault.reaction == Reaction.HOLD:
+            self._traj = None
+            self._cancel(f"fault {fault.code}")
+            self._hold_here()
+            if fault.reaction == Reaction.PARK:
+                a = self._current_pose_cmd()
+                self._segment_safe(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
+                                   State.STANDBY)
+
+    def _segment_safe(self, profile, after):
+        try:
+            self._segment(profile, after, internal=True)
+        except (ValueError, CommandRefused) as err:
+            self._traj = None  # cannot plan a way back: hold where we are
+            self._pending = None
+            self.plans_done.append((0, False, f"the fault's move cannot be planned: {err}", 0, 0.0, None))
+
+    def _poll_plan(self) -> None:
+        """A plan is pending with the planning process: take its answer if it has come, give
+        it up after PLAN_TIMEOUT_S, plan it here if the process has died."""
+        self._pending_cycles += 1
+        try:
+            result = self.planner.poll()
+        except ValueError as err:  # the planning process died: plan the request here
+            ticket, after, profile, design_for = self._pending
+            self._planner_lost(str(err))
+            self.planner.submit(profile, design_for)
+            r = self.planner.poll()
+            result = type(r)(ticket, r.traj, r.design, r.error, r.info)
+        if result is not None:
+            self._take_plan(result)
+        elif self._pending_cycles > self._plan_timeout_cycles:
+            ticket = self._pending[0]
+            self._pending = None
+            self._refused(ticket, f"planning took longer than {PLAN_TIMEOUT_S:g} s")
+            self._end_segment()
+
+    def cycle(self, lateness_s: float = 0.0, missed_streak: int = 0) -> CycleOutput:
+        if self._pending is not None and not self.planner.inline:
+            self._poll_plan()
+        board = self.board
+        sample_ad = board.read()
+        self.t_s = t_s = sample_ad.time_s
+        v = sample_ad.volts
+        channels = self.channels
+        y = channels.leg_lengths_m(v)
+        self.y_m[:] = y
+        pressures = self.pressures_pa
+        pressures[:] = channels.pressures_pa(v)
+        yd = self.estimator.update(y)
+        self.y_dot[:] = yd
+        fk = self.rig.solver.solve_forward(y, self._fk_guess)
+        fk_ok = fk.converged
+        if fk_ok:
+            self.pose_meas[:] = fk.pose
+            self._fk_guess = fk.pose
+        state = self.state
+        fault_now = self.fault
+        controlling = (state is _ENGAGED or state is _ENGAGING or state is _PARKING or (
+            state is _FAULT and fault_now is not None and fault_now.reaction < _STOP))
+        # setpoint of this cycle
+        y_d = yd_d = ydd_d = None
+        if controlling:
+            traj = self._traj
+            if traj is not None:
+                n = len(traj)
+                k = self._k
+                if k >= n:
+                    k = n - 1
+                if traj.__class__ is LiveMove:
+                    y_d, yd_d, ydd_d, pose_k = traj.at(k)
+                    self.pose_cmd[:] = pose_k
+                else:
+                    y_d, yd_d, ydd_d = traj.y_d[k], traj.yd_d[k], traj.ydd_d[k]
+                    self.pose_cmd[:] = traj.pose[k]
+                self._k += 1
+                if self._k >= n:
+                    self._hold_y = (traj.y_end if traj.__class__ is LiveMove else traj.y_d[-1]).copy()
+                    after = self._after
+                    self._traj = None
+                    self._end_segment()  # a run's own design ends with the run
+                    if state is _ENGAGING and after is _ENGAGED:
+                        self._up = True
+                    if state is _FAULT:
+                        # a fault's park (or fade) is done: stay latched; parked means null
+                        self._parked_in_fault = after is _STANDBY or self._parked_in_fault
+                    elif after is not None:
+                        self.state = after
+            else:
+                y_d = self._hold_y if self._hold_y is not None else y
+                yd_d = ydd_d = self._zero
+            if self._y_sp is None:
+                self._y_sp = y.copy()
+            self._y_sp = self.supervisor.limit_setpoint(y_d, self._y_sp)
+        state = self.state
+        moving = controlling and state is not _STANDBY
+        fault = self.supervisor.check_cycle(
+            t_s, v, y, yd, pressures, self.pose_meas if fk_ok else None,
+            fk_ok, fk.reason, self.pose_cmd if moving else None,
+            self._active.saturated,
+            missed_streak, moving,
+            watch_host=self.streaming and state is _ENGAGED and not self.busy,
+            y_cmd=self._y_sp if controlling else None)
+        if fault is not None:
+            if state is not _FAULT and state is not _ESTOP:
+                self._latch(fault)
+            elif self.fault is not None and fault.reaction > self.fault.reaction:
+                self._latch(fault)
+            state = self.state
+        # output
+        null = state is _OFF or state is _STANDBY or state is _ESTOP or (
+            state is _FAULT and (self._parked_in_fault or self.fault is None
+                                 or self.fault.reaction >= _STOP))
+        if controlling and not null:
+            controller = self.controller
+            if self.transfer_controller is not None and (state is not _ENGAGED or not self._up):
+                # below neutral (engaging, parking, a fault's move, or held after a stop on
+                # the way) the transfer law is in charge: the configured one has no design there
+                controller = self.transfer_controller
+            self._active = controller
+            volts = controller.update(y, yd, self._y_sp, yd_d, ydd_d)
+            if controller.nonfinite_cycles and not np.all(np.isfinite(volts)):
+                self._latch(make_fault("controller_nonfinite", t_s))
+                volts = self._zero
+        else:
+            volts = self._zero
+        if self.state is _OFF:
+            self._good = self._good + 1 if fault is None else 0
+            if self._good >= self._good_needed:
+                self.state = _STANDBY
+        out = self.volts
+        out[:] = volts
+        board.write(out, self.dump_open)
+        self.cycles += 1
+        return CycleOutput(out, self.dump_open)
+
+    @property
+    def fault_mask(self) -> int:
+        """The latched fault as a bit (its index in FAULT_CODES) for telemetry; 0 when none."""
+        return 1 << _FAULT_BITS[self.fault.code] if self.fault is not None else 0
+
+    def status(self) -> dict:
+        return {"state": self.state.value, "time_s": self.t_s, "pose": self.pose_meas.tolist(),
+                "pose_cmd": self.pose_cmd.tolist(), "leg_lengths_m": self.y_m.tolist(),
+                "pressures_pa": self.pressures_pa.tolist(), "valve_v": self.volts.tolist(),
+                "dump_open": self.dump_open, "busy": self.busy, "streaming": self.streaming,
+                "faults": [self.fault.as_dict()] if self.fault else [],
+                "fault_history": [f.as_dict() for f in self.supervisor.history[-20:]]}

@@ -1,0 +1,191 @@
+"""The control loop's states against the real SIL plant in lockstep."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hal.sil import Fault as PlantFault
+from hal.sil.board import SilBoard
+from stewartd.control.controllers import make_controller
+from stewartd.runtime.loop import CommandRefused, ControlLoop, State, settled_pose
+from stewartd.runtime.supervisor import CommandRejected
+
+DT = 1e-3
+
+
+def make_loop(rig, initial_pose=None, faults=()):
+    board = SilBoard(rig, seed=0, initial_pose=initial_pose, faults=faults)
+    board.configure()
+    board.activate()
+    return ControlLoop(rig, board, make_controller("pd", rig)), board
+
+
+def run(loop, board, seconds, record=None):
+    out = []
+    for _ in range(int(round(seconds / DT))):
+        loop.cycle()
+        board.advance(DT)
+        if record:
+            out.append(record(loop, board))
+    return out
+
+
+def engaged(rig):
+    loop, board = make_loop(rig, initial_pose=np.zeros(6))
+    run(loop, board, 0.05)
+    loop.engage()
+    run(loop, board, loop._traj.duration_s + 0.5)
+    assert loop.state is State.ENGAGED, loop.fault
+    return loop, board
+
+
+def test_off_to_standby_then_engage_from_settled_to_neutral(motion_bed):
+    settled = settled_pose(motion_bed)
+    # the settled pose is just above the cushion margin on every leg
+    y = motion_bed.solver.inverse(settled)
+    np.testing.assert_allclose(y, motion_bed.legs.min_length_m + motion_bed.supervisor.cushion_margin_m + 0.005,
+                               atol=1e-9)
+    loop, board = make_loop(motion_bed, initial_pose=settled)
+    assert loop.state is State.OFF
+    with pytest.raises(CommandRefused, match="state OFF"):
+        loop.engage()
+    run(loop, board, 0.05)
+    assert loop.state is State.STANDBY
+    assert np.all(loop.volts == 0)  # valves null in STANDBY
+    loop.engage()
+    assert loop.state is State.ENGAGING
+    duration = loop._traj.duration_s
+    # 0.38 m of leg travel on all six legs on a 70 l/min pump: slow by physics
+    assert duration > 15
+    margins = run(loop, board, duration + 1.0, record=lambda lp, b: (
+        min((b.plant.truth.leg_lengths_m - motion_bed.legs.min_length_m).min(),
+            (motion_bed.legs.max_length_m - b.plant.truth.leg_lengths_m).min())))
+    assert loop.state is State.ENGAGED and loop.fault is None
+    assert np.abs(board.plant.truth.pose).max() < 2e-3  # at neutral within 2 mm / 2 mrad
+    assert min(margins) > 0.005  # never onto the cushions
+
+
+def test_move_park_and_refusals(motion_bed):
+    loop, board = engaged(motion_bed)
+    with pytest.raises(CommandRejected, match="leg"):
+        loop.move([0.3, 0.3, 0.3, 0, 0, 0], 2.0)  # out of the workspace in leg space
+    assert not loop.busy
+    target = np.array([0.0, 0.02, 0.04, 0.0, np.radians(2.0), 0.0])
+    loop.move(target, 2.0)
+    with pytest.raises(CommandRefused, match="at rest"):
+        loop.move(np.zeros(6), 1.0)  # one motion at a time
+    run(loop, board, 3.0)
+    np.testing.assert_allclose(board.plant.truth.pose, target, atol=2e-3)
+    loop.park()
+    assert loop.state is State.PARKING
+    run(loop, board, loop._traj.duration_s + 0.5)
+    assert loop.state is State.STANDBY
+    np.testing.assert_allclose(board.plant.truth.pose, loop.settled, atol=3e-3)
+
+
+def test_estop_nulls_valves_and_opens_the_dump_at_once(motion_bed):
+    loop, board = engaged(motion_bed)
+    p0 = board.plant.truth.supply_pa
+    loop.estop()
+    out = loop.cycle()
+    board.advance(DT)
+    assert loop.state is State.ESTOP
+    assert out.dump_open and np.all(out.volts == 0)
+    run(loop, board, 0.5)
+    assert board.plant.truth.supply_pa < 0.5 * p0
+    with pytest.raises(CommandRefused, match="state ESTOP"):
+        loop.engage()
+
+
+def test_lvdt_break_faults_and_stops_without_cushion_impact(motion_bed):
+    loop, board = make_loop(motion_bed, initial_pose=np.zeros(6),
+                            faults=[PlantFault("lvdt_break", at_s=5.0, leg=3)])
+    run(loop, board, 0.05)
+    loop.engage()
+    run(loop, board, 4.9)
+    assert loop.state is State.ENGAGED
+    loop.move([0.0, 0.0, 0.05, 0.0, 0.0, 0.0], 3.0)
+    legs = run(loop, board, 2.0, record=lambda lp, b: b.plant.truth.leg_lengths_m.copy())
+    assert loop.state is State.FAULT
+    assert loop.fault.code == "sensor_rail" and loop.fault.values["leg"] == 3
+    assert np.all(loop.volts == 0)  # stopped: valves at null
+    legs = np.array(legs)
+    assert legs.min() > motion_bed.legs.min_length_m + 0.02
+    assert legs.max() < motion_bed.legs.max_length_m - 0.02
+    with pytest.raises(CommandRefused, match="cause is still there"):
+        loop.reset()
+    assert "3" in loop.status()["faults"][0]["message"]
+
+
+def test_illegal_commands_name_the_state(motion_bed):
+    loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
+    run(loop, board, 0.05)
+    for cmd in (loop.park, loop.stop, loop.reset):
+        with pytest.raises(CommandRefused, match="STANDBY"):
+            cmd()
+    with pytest.raises(CommandRefused, match="ENGAGED"):
+        loop.move(np.zeros(6), 1.0)
+
+
+def test_streamed_setpoints_are_followed_then_a_silent_host_fades_to_neutral(motion_bed):
+    loop, board = engaged(motion_bed)
+    timeout = motion_bed.supervisor.host_timeout_s
+    # a host streams a 20 mm heave ramp at 100 Hz over 1 s, then falls silent
+    for k in range(1, 101):
+        loop.setpoint(np.array([0, 0, 0.02 * k / 100, 0, 0, 0]))
+        run(loop, board, 0.01)
+    run(loop, board, 0.3)
+    assert loop.streaming and loop.state is State.ENGAGED
+    assert abs(loop.pose_meas[2] - 0.02) < 0.002  # followed (tolerance: a few LVDT steps + lag)
+    # silent for less than the timeout: it holds; past the timeout: a fault and the fade
+    run(loop, board, timeout - 0.3 - 0.1)
+    assert loop.state is State.ENGAGED
+    trace = run(loop, board, 0.3, record=lambda lp, b: (lp.state, lp.pose_meas[2]))
+    assert loop.state is State.FAULT and loop.fault.code == "host_timeout"
+    assert not loop.streaming
+    # the fade: back to neutral, smoothly, under control (valves not null), never a hold of 20 mm
+    run(loop, board, loop.transfer_time_s(np.array([0, 0, 0.02, 0, 0, 0]), np.zeros(6)) + 0.5)
+    assert loop.state is State.FAULT and loop._traj is None
+    assert abs(loop.pose_meas[2]) < 0.002
+    assert max(abs(np.diff([z for _, z in trace]))) < 0.2 * DT * 1.5  # no jump (leg speed bound)
+    # reset after the fade: engaged again, holding neutral, the host no longer watched
+    loop.reset()
+    assert loop.state is State.ENGAGED and not loop.streaming
+    run(loop, board, timeout + 0.5)
+    assert loop.state is State.ENGAGED and abs(loop.pose_meas[2]) < 0.002
+
+
+def test_setpoint_refusals_change_nothing(motion_bed):
+    loop, board = engaged(motion_bed)
+    with pytest.raises(CommandRejected, match="moves a leg"):
+        loop.setpoint(np.array([0, 0, 0.05, 0, 0, 0]))  # 50 mm at once
+    with pytest.raises(CommandRejected, match="pose refused"):
+        loop.setpoint(np.array([0.5, 0, 0, 0, 0, 0]))  # outside the workspace
+    assert not loop.streaming and np.allclose(loop.pose_cmd, 0)
+    loop.move(np.array([0, 0, 0.03, 0, 0, 0]), 2.0)
+    with pytest.raises(CommandRefused, match="no move or profile running"):
+        loop.setpoint(np.array([0, 0, 0.001, 0, 0, 0]))
+    # without a streaming host, silence is no fault: the loop holds a move's end for ever
+    run(loop, board, 2.0 + motion_bed.supervisor.host_timeout_s + 0.5)
+    assert loop.state is State.ENGAGED and abs(loop.pose_meas[2] - 0.03) < 0.002
+
+
+def test_shutting_down_in_a_hold_fault_parks(motion_bed):
+    """SIGTERM in a regulating fault (here the host-timeout fade, done, holding neutral): the
+    daemon parks rather than dropping the valves where the platform stands."""
+    loop, board = engaged(motion_bed)
+    loop.setpoint(np.array([0, 0, 0.005, 0, 0, 0]))
+    run(loop, board, motion_bed.supervisor.host_timeout_s + 0.2)
+    assert loop.state is State.FAULT and loop.regulating_fault
+    run(loop, board, loop._traj.duration_s + 0.2 if loop._traj is not None else 0.2)
+    loop.park_from_fault()
+    assert loop.busy
+    while loop.busy:
+        run(loop, board, 0.01)
+    assert loop.state is State.FAULT and not loop.regulating_fault  # parked: the valves at null
+    run(loop, board, 0.05)
+    assert np.all(loop.volts == 0)
+    np.testing.assert_allclose(loop.y_m, motion_bed.solver.inverse(loop.settled), atol=0.003)
+    with pytest.raises(CommandRefused):
+        loop.park_from_fault()
