@@ -67,7 +67,7 @@ class Board(ABC):
 
     name: ClassVar[str] = "abstract"
 
-    def __init__(self, rig: "RigConfig"):
+    def __init__(self, rig: RigConfig):
         self.rig = rig
         self.state = BoardState.UNCONFIGURED
         self.channels = 6 + rig.io.pressure_channels
@@ -101,7 +101,7 @@ class Board(ABC):
             self._close()
         self.state = BoardState.FINALIZED
 
-    def __enter__(self) -> "Board":
+    def __enter__(self) -> Board:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -158,7 +158,7 @@ class Board(ABC):
 
     # -- hooks -----------------------------------------------------------------------------
 
-    def _open(self) -> None:
+    def _open(self) -> None:  # noqa: B027 (optional hook)
         """Open the device (port, bus, plant). Default: nothing."""
 
     @abstractmethod
@@ -169,7 +169,7 @@ class Board(ABC):
     def _write(self, valve_v: np.ndarray, dump_open: bool) -> None:
         """Drive the DA outputs with checked, clipped volts."""
 
-    def _close(self) -> None:
+    def _close(self) -> None:  # noqa: B027 (optional hook)
         """Release the device. Default: nothing."""
 
 

@@ -40,10 +40,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stewartd.cli.daemon import build  # noqa: E402
+from stewartd.control.trajectory import sample  # noqa: E402
 from stewartd.rig.config import load_rig  # noqa: E402
 from stewartd.runtime.loop import State  # noqa: E402
 from stewartd.studies.scenario import load_scenario  # noqa: E402
-from stewartd.control.trajectory import sample  # noqa: E402
 
 try:
     from stewartd.control.design import design_for
@@ -98,7 +98,7 @@ class EngageFailed(RuntimeError):
     pass
 
 
-def _drive(loop, profile, n: int, stages: "_Stages | None" = None) -> tuple[np.ndarray, dict]:
+def _drive(loop, profile, n: int, stages: _Stages | None = None) -> tuple[np.ndarray, dict]:
     """N lockstep cycles; returns the cycle times (us) and counts of states and restarts."""
     board = loop.board
     dt = loop.dt_s

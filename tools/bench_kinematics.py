@@ -25,9 +25,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stewartd.rig import dynamics
-
-from stewartd.rig import kinematics  # noqa: E402
+from stewartd.rig import (
+    dynamics,
+    kinematics,  # noqa: E402
+)
 from stewartd.rig.config import load_rig  # noqa: E402
 from stewartd.rig.workspace import sample_reachable  # noqa: E402
 

@@ -899,8 +899,8 @@ def _window(setup: Setup, sock: str, t0: float, p: subprocess.Popen, has_stats: 
 
 
 def run_once(setup: Setup, name: str, flood: bool, tmp: Path) -> dict:
-    from stewartd.interfaces.messages import COMMANDS
     from stewartd.interfaces.client import DaemonRefused
+    from stewartd.interfaces.messages import COMMANDS
 
     children = Children()
     result: dict = {"name": name, "flood": None}

@@ -34,8 +34,8 @@ DEFAULT = ("paper-angular", "paper-translational", "paper-angular-heavy", "proto
 
 def _one(job):
     from stewartd.rig.config import load_rig
-    from stewartd.studies.scenario import load_scenario
     from stewartd.runtime.sim import run_scenario
+    from stewartd.studies.scenario import load_scenario
 
     scenario, controller, overrides = job
     sc = load_scenario(scenario)

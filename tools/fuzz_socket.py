@@ -147,13 +147,17 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from stewartd.interfaces.messages import COMMANDS, RequestError, parse_request
-
-from stewartd.interfaces.unix_socket import CommandServer
-
-from stewartd.interfaces.client import Connection, DaemonDisconnected, DaemonNotRunning, DaemonRefused, DaemonTimeout, call
-
-from stewartd.interfaces.framing import FrameDecoder, FrameTooLarge, ProtocolError, encode_frame
+from stewartd.interfaces.client import (  # noqa: E402
+    Connection,
+    DaemonDisconnected,
+    DaemonNotRunning,
+    DaemonRefused,
+    DaemonTimeout,
+    call,
+)
+from stewartd.interfaces.framing import FrameDecoder, FrameTooLarge, ProtocolError, encode_frame  # noqa: E402
+from stewartd.interfaces.messages import COMMANDS, RequestError, parse_request  # noqa: E402
+from stewartd.interfaces.unix_socket import CommandServer  # noqa: E402
 
 REPLY_TIMEOUT_S = 10.0  # an owed reply not in by then is unanswered
 STOP_TIMEOUT_S = 5.0  # the stop under saturation
@@ -1117,7 +1121,7 @@ def _percentiles_ms(sorted_s: list[float]) -> dict:
 
 
 class Session:
-    def __init__(self, engine: "Engine", plan: Plan, tally: Tally, *, slow_s: float | None = None):
+    def __init__(self, engine: Engine, plan: Plan, tally: Tally, *, slow_s: float | None = None):
         self.e = engine
         self.plan = plan
         self.t = tally
@@ -1470,7 +1474,7 @@ class Session:
 
 
 class Engine:
-    def __init__(self, path: str, limit: int, verdicts: Verdicts, daemon: "Daemon", canary_text: str):
+    def __init__(self, path: str, limit: int, verdicts: Verdicts, daemon: Daemon, canary_text: str):
         self.path = path
         self.limit = limit
         self.verdicts = verdicts

@@ -29,8 +29,8 @@ sys.path.insert(0, str(ROOT))
 
 def _one(job):
     from stewartd.rig.config import load_rig
-    from stewartd.studies.scenario import load_scenario
     from stewartd.runtime.sim import run_scenario
+    from stewartd.studies.scenario import load_scenario
 
     config, overrides, scenario, controller, duration = job
     rig = load_rig(config, overrides)

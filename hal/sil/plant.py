@@ -120,7 +120,7 @@ class HydraulicPlant:
     """The SIL motion base. ``step`` advances it with the valve voltages held; ``read`` gives the
     AD channel voltages; ``truth`` the true state (tests only)."""
 
-    def __init__(self, rig: "RigConfig", seed: int = 0, overrides: PlantOverrides | None = None,
+    def __init__(self, rig: RigConfig, seed: int = 0, overrides: PlantOverrides | None = None,
                  initial_pose=None, faults=()):
         if rig.io.pressure_channels != 14:
             raise PlantError(f"the SIL plant models 14 pressure channels (12 chambers, supply, "
@@ -198,7 +198,7 @@ class HydraulicPlant:
     # -- set-up --------------------------------------------------------------------------------
 
     @staticmethod
-    def _parameters(rig: "RigConfig", ov: PlantOverrides) -> np.ndarray:
+    def _parameters(rig: RigConfig, ov: PlantOverrides) -> np.ndarray:
         h, pay, sil = rig.hydraulics, rig.payload, rig.sil
         par = np.zeros(K.N_PAR)
         com = pay.com_offset_m if ov.com_offset_m is None else ov.com_offset_m
@@ -283,9 +283,9 @@ class HydraulicPlant:
         dl = self._par[K.P_UNDERLAP]
         bias = np.empty(6)
         for i in range(6):
-            def imbalance(u):
+            def imbalance(u, load=loads[i]):
                 pa, pb = self._rest_pressures(u, ps)
-                return pa * AA - pb * AB - loads[i]
+                return pa * AA - pb * AB - load
             bias[i] = brentq(imbalance, -dl * 0.99, dl * 0.99, xtol=1e-12) * self._valve_full_v
         return bias
 

@@ -51,8 +51,8 @@ def build(rig, backend: str, seed: int = 0, faults=()):
     from hal.registry import open_board
     from stewartd.control.controllers import controller_class
     from stewartd.control.design import compute_design
-    from stewartd.runtime.loop import ControlLoop, settled_pose
     from stewartd.rig.workspace import sample_reachable
+    from stewartd.runtime.loop import ControlLoop, settled_pose
 
     options = ({"seed": seed, "initial_pose": settled_pose(rig), "faults": tuple(faults)}
                if backend == "sil" else {})
@@ -66,8 +66,8 @@ def build(rig, backend: str, seed: int = 0, faults=()):
         # whole workspace it does not) and the path of its own engage and park between the
         # settled pose and neutral, with the leg speed and acceleration bounds of that move.
         # A `run` gets a design of its own profile (stewartd.runtime.planner).
-        from stewartd.runtime.loop import MoveProfile
         from stewartd.control.trajectory import sample
+        from stewartd.runtime.loop import MoveProfile
 
         probe = ControlLoop(rig, board, controller_class("pd")(rig))
         start = settled_pose(rig)

@@ -65,9 +65,9 @@ def _design(args: argparse.Namespace) -> int:
     if rig is None:
         return 1
     if args.scenario:
-        from stewartd.studies.scenario import load_scenario
-        from stewartd.runtime.sim import design_for
         from stewartd.control.trajectory import sample
+        from stewartd.runtime.sim import design_for
+        from stewartd.studies.scenario import load_scenario
 
         try:
             sc = load_scenario(args.scenario)
@@ -103,8 +103,8 @@ def _design(args: argparse.Namespace) -> int:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from stewartd.studies.scenario import load_scenario
     from stewartd.runtime.sim import run_scenario
+    from stewartd.studies.scenario import load_scenario
 
     rig = _load(args.config, args.set)
     if rig is None:
@@ -121,9 +121,9 @@ def _sim(args: argparse.Namespace) -> int:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(s, fh, indent=2, default=float)
     if args.plot:
-        from stewartd.studies import metrics
-        from stewartd.runtime.sim import ANGULAR
         from stewartd.rig.workspace import AXES
+        from stewartd.runtime.sim import ANGULAR
+        from stewartd.studies import metrics
 
         rec = result.record
         axes = list(sc.excited_axes()) or list(AXES)
@@ -180,7 +180,13 @@ DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
 
 def _report(args: argparse.Namespace, cmd: str, err: Exception) -> None:
     """One operator's message for a failure to talk to the daemon."""
-    from stewartd.interfaces.client import DaemonDisconnected, DaemonNotRunning, DaemonPermissionDenied, DaemonRefused, DaemonTimeout
+    from stewartd.interfaces.client import (
+        DaemonDisconnected,
+        DaemonNotRunning,
+        DaemonPermissionDenied,
+        DaemonRefused,
+        DaemonTimeout,
+    )
 
     if isinstance(err, DaemonNotRunning):
         text = str(err)
@@ -306,8 +312,8 @@ def _read_run_files(name: str) -> tuple[str, dict[str, bytes]]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from stewartd.interfaces.messages import MAX_UPLOAD_CHUNK_BYTES
     from stewartd.interfaces.client import Connection
+    from stewartd.interfaces.messages import MAX_UPLOAD_CHUNK_BYTES
 
     try:
         text, files = _read_run_files(args.profile)
@@ -374,7 +380,6 @@ def _wait(args: argparse.Namespace) -> int:
     import time
 
     from stewartd.interfaces.client import DaemonNotRunning, DaemonRefused, DaemonTimeout, call
-
     from stewartd.runtime.loop import State
 
     wanted = {w.strip().upper() for w in args.states.split(",")}
@@ -577,8 +582,8 @@ def _watch(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from stewartd.interfaces.recording import TelemetryError, read_recording
     from stewartd.interfaces.export import export_csv, plot_recording
+    from stewartd.interfaces.recording import TelemetryError, read_recording
 
     if not args.csv and not args.plot:
         print("stewartctl: export: say --csv OUT.csv and/or --plot OUT.png", file=sys.stderr)

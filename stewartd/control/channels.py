@@ -15,7 +15,7 @@ if TYPE_CHECKING:
 class ChannelMap:
     """Channel layout: six LVDTs, then chambers A1, B1, ..., A6, B6, supply, return."""
 
-    def __init__(self, rig: "RigConfig"):
+    def __init__(self, rig: RigConfig):
         io, legs = rig.io, rig.legs
         vlo, vhi = io.lvdt_range_v
         self._m_per_v = legs.stroke_m / (vhi - vlo)

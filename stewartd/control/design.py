@@ -127,7 +127,7 @@ class Design:  # noqa: PLR0902 - plain data
         }
 
 
-def uncertainty_corners(rig: "RigConfig") -> list[BodyParameters]:
+def uncertainty_corners(rig: RigConfig) -> list[BodyParameters]:
     """Every corner of the uncertainty box: mass end x inertia end x centre-of-mass corner
     (mass and inertia vary independently, so the mixed corners count: lambda_E is largest at
     one of them when the centre of mass is fixed)."""
@@ -141,7 +141,7 @@ def uncertainty_corners(rig: "RigConfig") -> list[BodyParameters]:
             for i in sorted(set(u.inertia_scale))]
 
 
-def nominal_M1(rig: "RigConfig") -> np.ndarray:
+def nominal_M1(rig: RigConfig) -> np.ndarray:
     return linkspace_inertia_many(rig, np.zeros((1, 6)), rig.nominal_body)[0]
 
 
@@ -157,7 +157,7 @@ def _region_poses(rig, poses, samples, seed):
     return poses, f"{len(poses)} poses of the trajectory"
 
 
-def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
+def compute_design(rig: RigConfig, poses=None, v_max: float | None = None,
                    a_max: float | None = None, samples: int = 1500, seed: int = 0,
                    velocity_samples: int = 600) -> Design:
     """Nominal model, Lyapunov solution and sampled bounds. ``poses`` restricts the region to
@@ -229,7 +229,7 @@ def compute_design(rig: "RigConfig", poses=None, v_max: float | None = None,
 
 
 
-def design_for(rig: "RigConfig", traj) -> Design:
+def design_for(rig: RigConfig, traj) -> Design:
     """Bounds for the region a trajectory (:class:`~stewartd.control.trajectory.LegTrajectory`) visits:
     its poses, and the largest |y_dot_d| and |y_ddot_d| it asks for (the paper's rho depends on
     them; the whole workspace violates Assumption 2 on the reference rigs). ``stewartctl sim``

@@ -27,7 +27,7 @@ class VelocityEstimator:
     """Per-leg velocity estimate; ``update(y)`` once per cycle with the measured lengths. The
     returned array is the estimator's own buffer, overwritten each cycle: copy to keep it."""
 
-    def __init__(self, rig: "RigConfig", dt_s: float | None = None):
+    def __init__(self, rig: RigConfig, dt_s: float | None = None):
         cfg = rig.estimator
         self.kind = cfg.kind
         self.dt_s = 1.0 / rig.loop.rate_hz if dt_s is None else dt_s

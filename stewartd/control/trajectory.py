@@ -36,9 +36,10 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -50,7 +51,7 @@ from stewartd.rig.geometry import (
     rotation_hessian_entries,
 )
 from stewartd.rig.kinematics import inverse_many, jacobian_many
-from stewartd.rig.workspace import AXES, _ANGULAR, check_poses
+from stewartd.rig.workspace import _ANGULAR, AXES, check_poses
 
 if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
@@ -233,7 +234,7 @@ class SineProfile(Profile):
             self._terms[a] = tuple(_frozen(x) for x in arrays)
 
     @classmethod
-    def paper_angular(cls, duration_s: float = 30.0) -> "SineProfile":
+    def paper_angular(cls, duration_s: float = 30.0) -> SineProfile:
         """ACCEPTANCE.md ``paper-angular``: roll, pitch and yaw each
         ``sin(0.2 * 2 pi t) + 0.5 sin(0.6 * 2 pi t)`` deg, together."""
         amps = (math.radians(1.0), math.radians(0.5))
@@ -241,7 +242,7 @@ class SineProfile(Profile):
         return cls({"roll": spec, "pitch": spec, "yaw": spec}, duration_s)
 
     @classmethod
-    def paper_translational(cls, duration_s: float = 30.0) -> "SineProfile":
+    def paper_translational(cls, duration_s: float = 30.0) -> SineProfile:
         """ACCEPTANCE.md ``paper-translational``: surge, sway and heave each
         ``0.02 (sin(0.2 * 2 pi t) + 0.5 sin(0.6 * 2 pi t))`` m, together."""
         spec = ((0.02, 0.01), (0.2, 0.6), (0.0, 0.0))
@@ -381,7 +382,7 @@ class CsvProfile(Profile):
         self._accel = self._spline.derivative(2)
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "CsvProfile":
+    def from_file(cls, path: str | Path) -> CsvProfile:
         """Read a profile file: comma-separated, a header row, then one row per sample.
 
         The header names the columns: ``time_s`` (required) and any of ``surge_m``, ``sway_m``,
@@ -508,7 +509,7 @@ class Ramped(Profile):
                                   f"duration {self._duration_s:g} s")
 
     @classmethod
-    def for_rig(cls, rig: "RigConfig", profile: Profile) -> "Ramped":
+    def for_rig(cls, rig: RigConfig, profile: Profile) -> Ramped:
         """``profile`` with the rig's ``trajectory.ramp_s``."""
         return cls(profile, rig.trajectory.ramp_s)
 
@@ -569,7 +570,7 @@ def sample_times(duration_s: float, rate_hz: float) -> np.ndarray:
     return t
 
 
-def jdot_qdot_many(rig: "RigConfig", poses: np.ndarray, pose_rates: np.ndarray,
+def jdot_qdot_many(rig: RigConfig, poses: np.ndarray, pose_rates: np.ndarray,
                    chunk: int = 4096) -> np.ndarray:
     """``J_dot(q, q_dot) q_dot`` (N, 6) for poses and pose rates (N, 6), vectorised.
 
@@ -611,7 +612,7 @@ def jdot_qdot_many(rig: "RigConfig", poses: np.ndarray, pose_rates: np.ndarray,
     return out
 
 
-def sample(rig: "RigConfig", profile: Profile, rate_hz: float | None = None) -> LegTrajectory:
+def sample(rig: RigConfig, profile: Profile, rate_hz: float | None = None) -> LegTrajectory:
     """Sample ``profile`` at ``rate_hz`` (default ``rig.loop.rate_hz``) from 0 to
     ``duration_s`` inclusive (:func:`sample_times`), with leg lengths from
     :func:`~stewartd.rig.kinematics.inverse_many`, leg velocities ``J q_dot`` and accelerations
@@ -695,7 +696,7 @@ def _command_differences(traj: LegTrajectory, speed_limit: float, accel_limit: f
     return v, too_fast, acc, too_hard, h
 
 
-def check_trajectory(rig: "RigConfig", traj: LegTrajectory, margin_m: float | None = None,
+def check_trajectory(rig: RigConfig, traj: LegTrajectory, margin_m: float | None = None,
                      held_y=None) -> None:
     """Refuse ``traj`` at its first sample that leaves the workspace or asks too much of a leg.
 
@@ -882,7 +883,7 @@ def _pose6(name: str, pose) -> np.ndarray:
     return pose
 
 
-def quintic_move_limits(rig: "RigConfig", a, b, points: int = _QUINTIC_POINTS) -> QuinticLimits:
+def quintic_move_limits(rig: RigConfig, a, b, points: int = _QUINTIC_POINTS) -> QuinticLimits:
     """The leg speeds and accelerations of a quintic move ``q(t) = a + S(t / T) (b - a)`` (the
     loop's ``MoveProfile``; ``S`` the :func:`smoothstep`) and the shortest ``T`` that keeps them
     within ``workspace.max_leg_speed_m_s`` and ``max_leg_accel_m_s2``.
@@ -946,7 +947,7 @@ def quintic_move_limits(rig: "RigConfig", a, b, points: int = _QUINTIC_POINTS) -
                          *(_frozen(x) for x in (exact, travel, rate, accel)))
 
 
-def quintic_min_duration_s(rig: "RigConfig", a, b) -> float:
+def quintic_min_duration_s(rig: RigConfig, a, b) -> float:
     """The shortest duration (s) of a quintic smoothstep move from pose ``a`` to pose ``b`` (m
     and rad; the loop's ``MoveProfile``) that keeps every leg within
     ``workspace.max_leg_speed_m_s`` and ``max_leg_accel_m_s2``: the duration at which the

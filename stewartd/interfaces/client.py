@@ -176,7 +176,7 @@ class Connection:
     def close(self) -> None:
         self._sock.close()
 
-    def __enter__(self) -> "Connection":
+    def __enter__(self) -> Connection:
         return self
 
     def __exit__(self, *exc) -> None:

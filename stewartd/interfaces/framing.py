@@ -133,7 +133,7 @@ class FrameDecoder:
     collector frees (and the daemon's loop runs with the collector frozen).
     """
 
-    def __init__(self, max_frame_bytes: int, limits: "Limits | None" = None):
+    def __init__(self, max_frame_bytes: int, limits: Limits | None = None):
         if max_frame_bytes <= 0:
             raise ValueError(f"max_frame_bytes must be positive, got {max_frame_bytes}")
         self.max_frame_bytes = max_frame_bytes

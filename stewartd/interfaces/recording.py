@@ -39,10 +39,11 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -325,7 +326,7 @@ class Recorder:
         finally:
             self._fh.close()
 
-    def __enter__(self) -> "Recorder":
+    def __enter__(self) -> Recorder:
         return self
 
     def __exit__(self, *exc_info) -> None:
@@ -556,7 +557,7 @@ class StreamWriter:
         if not self._fh.closed:
             self._fh.close()
 
-    def __enter__(self) -> "StreamWriter":
+    def __enter__(self) -> StreamWriter:
         return self
 
     def __exit__(self, *exc_info) -> None:

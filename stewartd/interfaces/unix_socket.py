@@ -418,15 +418,15 @@ class CommandServer:
         self._enqueue(client, encode_frame(obj), self._carry)
         return not client.dead
 
-    def complete(self, deferred: "Deferred", result: Mapping) -> bool:
+    def complete(self, deferred: Deferred, result: Mapping) -> bool:
         """Send the reply a handler deferred; False when its client has gone."""
         return self._send_deferred(deferred, ok_reply(deferred.request_id, result))
 
-    def fail(self, deferred: "Deferred", code: str, message: str, field: str | None = None) -> bool:
+    def fail(self, deferred: Deferred, code: str, message: str, field: str | None = None) -> bool:
         """Send the refusal of a request whose handler deferred its answer."""
         return self._send_deferred(deferred, error_reply(deferred.request_id, code, message, field))
 
-    def _send_deferred(self, deferred: "Deferred", reply: dict) -> bool:
+    def _send_deferred(self, deferred: Deferred, reply: dict) -> bool:
         if self._closed:
             raise ServerClosedError("the command server is closed")
         client = self._clients.get(deferred.client_id)
@@ -510,7 +510,7 @@ class CommandServer:
         except FileNotFoundError:
             pass
 
-    def __enter__(self) -> "CommandServer":
+    def __enter__(self) -> CommandServer:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -55,7 +55,7 @@ class InertiaBounds:
     method: str = "sampled workspace, Sigma corners (max) and CoM grid (min), SLSQP sharpening"
 
 
-def _corner_bodies(rig: "RigConfig", top: bool, grid: int) -> list[BodyParameters]:
+def _corner_bodies(rig: RigConfig, top: bool, grid: int) -> list[BodyParameters]:
     nominal = BodyParameters.nominal(rig)
     unc = rig.uncertainty
     scale_m = unc.mass_scale[1 if top else 0]
@@ -65,13 +65,13 @@ def _corner_bodies(rig: "RigConfig", top: bool, grid: int) -> list[BodyParameter
     return [nominal.scaled(scale_m, scale_i, c) for c in itertools.product(*axes)]
 
 
-def _eig_extreme(rig: "RigConfig", pose: np.ndarray, body: BodyParameters, top: bool) -> float:
+def _eig_extreme(rig: RigConfig, pose: np.ndarray, body: BodyParameters, top: bool) -> float:
     M1 = linkspace_inertia_many(rig, pose[None, :], body)[0]
     ev = np.linalg.eigvalsh(M1)
     return float(ev[-1] if top else ev[0])
 
 
-def _sharpen(rig: "RigConfig", pose: np.ndarray, body: BodyParameters, top: bool
+def _sharpen(rig: RigConfig, pose: np.ndarray, body: BodyParameters, top: bool
              ) -> tuple[float, np.ndarray, BodyParameters]:
     """Local optimisation of the extreme eigenvalue from a sampled start (SLSQP)."""
     from scipy.optimize import minimize
@@ -115,11 +115,11 @@ def _sharpen(rig: "RigConfig", pose: np.ndarray, body: BodyParameters, top: bool
     return _eig_extreme(rig, q, b, top), np.array(q, dtype=float), b
 
 
-def _reachable(rig: "RigConfig", q: np.ndarray) -> bool:
+def _reachable(rig: RigConfig, q: np.ndarray) -> bool:
     return bool(check_poses(rig, q[None], 0.0).ok[0])
 
 
-def m1_bounds(rig: "RigConfig", samples: int | None = None, seed: int | None = None,
+def m1_bounds(rig: RigConfig, samples: int | None = None, seed: int | None = None,
               sharpen: bool = True) -> InertiaBounds:
     """sigma_lo and sigma_hi of Assumption 3 for the configured workspace and uncertainty set."""
     samples = rig.workspace.bound_samples if samples is None else samples

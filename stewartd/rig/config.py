@@ -30,7 +30,7 @@ import reprlib
 import tomllib
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -81,7 +81,7 @@ class ParametricGeometry(_Section):
     platform_pair_centres_deg: Angle3 = (60.0, 180.0, 300.0)
 
     @model_validator(mode="after")
-    def _chords_fit(self) -> "ParametricGeometry":
+    def _chords_fit(self) -> ParametricGeometry:
         problems = []
         for side in ("base", "platform"):
             spacing = getattr(self, f"{side}_pair_spacing_m")
@@ -137,7 +137,7 @@ class ExplicitGeometry(_Section):
                 np.array(self.platform_joints_m, dtype=float).T.copy())
 
 
-Geometry = Annotated[Union[ParametricGeometry, ExplicitGeometry], Field(discriminator="kind")]
+Geometry = Annotated[ParametricGeometry | ExplicitGeometry, Field(discriminator="kind")]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -153,7 +153,7 @@ class Legs(_Section):
     max_length_m: Positive
 
     @model_validator(mode="after")
-    def _neutral_inside(self) -> "Legs":
+    def _neutral_inside(self) -> Legs:
         if self.min_length_m >= self.max_length_m:
             _raise_all([f"min_length_m: {self.min_length_m:g} m is not below max_length_m "
                         f"{self.max_length_m:g} m"])
@@ -222,7 +222,7 @@ class Uncertainty(_Section):
     dead_volume_m3: PositiveRange
 
     @model_validator(mode="after")
-    def _ordered(self) -> "Uncertainty":
+    def _ordered(self) -> Uncertainty:
         problems = []
         for name in type(self).model_fields:
             lo, hi = getattr(self, name)
@@ -265,7 +265,7 @@ class Hydraulics(_Section):
     cushion_damping_n_s_m: NonNegative
 
     @model_validator(mode="after")
-    def _consistent(self) -> "Hydraulics":
+    def _consistent(self) -> Hydraulics:
         problems = []
         if self.annulus_area_m2 >= self.piston_area_m2:
             problems.append(f"annulus_area_m2: {self.annulus_area_m2:g} m^2 is not below "
@@ -307,7 +307,7 @@ class IO(_Section):
         default=0.05, description="board watchdog: valve outputs go to null without a DA update")
 
     @model_validator(mode="after")
-    def _ranges(self) -> "IO":
+    def _ranges(self) -> IO:
         problems = []
         for name in ("ad_range_v", "da_range_v", "lvdt_range_v", "pressure_range_pa",
                      "pressure_range_v"):

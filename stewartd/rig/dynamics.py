@@ -55,14 +55,14 @@ class BodyParameters:
     gravity_m_s2: float
 
     @classmethod
-    def nominal(cls, rig: "RigConfig") -> "BodyParameters":
+    def nominal(cls, rig: RigConfig) -> BodyParameters:
         """The configured payload (sigma_bar, the controller's nominal model)."""
         p = rig.payload
         return cls(float(p.mass_kg), tuple(map(float, p.inertia_kg_m2)),
                    tuple(map(float, p.com_offset_m)), float(p.gravity_m_s2))
 
     def scaled(self, mass_scale: float = 1.0, inertia_scale: float = 1.0,
-               com_offset_m=None) -> "BodyParameters":
+               com_offset_m=None) -> BodyParameters:
         """A point of the uncertainty set: scaled mass and inertia, optionally another CoM."""
         return replace(
             self,
@@ -73,7 +73,7 @@ class BodyParameters:
         )
 
 
-def _body(rig: "RigConfig", body: BodyParameters | None) -> BodyParameters:
+def _body(rig: RigConfig, body: BodyParameters | None) -> BodyParameters:
     return rig.nominal_body if body is None else body
 
 
@@ -87,7 +87,7 @@ def _q_matrices(beta: float, gamma: float, beta_dot: float, gamma_dot: float):
     return Q, Qd
 
 
-def workspace_terms(rig: "RigConfig", pose, pose_rate, body: BodyParameters | None = None
+def workspace_terms(rig: RigConfig, pose, pose_rate, body: BodyParameters | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """M (6, 6), C (6, 6) and G (6,) at ``pose`` moving at ``pose_rate``, computed together."""
     return _workspace_terms(_as_pose(pose), _as_pose(pose_rate), _body(rig, body))
@@ -169,17 +169,17 @@ def _workspace_terms(pose: np.ndarray, rate: np.ndarray, body: BodyParameters):
     return M, C, G
 
 
-def mass_matrix(rig: "RigConfig", pose, body: BodyParameters | None = None) -> np.ndarray:
+def mass_matrix(rig: RigConfig, pose, body: BodyParameters | None = None) -> np.ndarray:
     """Workspace inertia matrix M(q) (6, 6), symmetric positive definite."""
     return workspace_terms(rig, pose, np.zeros(6), body)[0]
 
 
-def coriolis(rig: "RigConfig", pose, pose_rate, body: BodyParameters | None = None) -> np.ndarray:
+def coriolis(rig: RigConfig, pose, pose_rate, body: BodyParameters | None = None) -> np.ndarray:
     """Workspace Coriolis and centrifugal matrix C(q, q_dot) (6, 6), with M_dot - 2C skew."""
     return workspace_terms(rig, pose, pose_rate, body)[1]
 
 
-def gravity(rig: "RigConfig", pose, body: BodyParameters | None = None) -> np.ndarray:
+def gravity(rig: RigConfig, pose, body: BodyParameters | None = None) -> np.ndarray:
     """Workspace gravity vector G(q) (6,), on the left-hand side with z up."""
     return workspace_terms(rig, pose, np.zeros(6), body)[2]
 
@@ -197,7 +197,7 @@ class LinkspaceTerms:
     leg_lengths_m: np.ndarray
 
 
-def linkspace(rig: "RigConfig", pose, pose_rate, body: BodyParameters | None = None
+def linkspace(rig: RigConfig, pose, pose_rate, body: BodyParameters | None = None
               ) -> LinkspaceTerms:
     """M1, C1, G1 at ``pose`` moving at ``pose_rate`` (workspace rates; ``y_dot = J q_dot``).
 
@@ -261,7 +261,7 @@ def gravity_many(poses: np.ndarray, body: BodyParameters) -> np.ndarray:
     return G
 
 
-def linkspace_inertia_many(rig: "RigConfig", poses: np.ndarray, body: BodyParameters,
+def linkspace_inertia_many(rig: RigConfig, poses: np.ndarray, body: BodyParameters,
                            J_inv: np.ndarray | None = None) -> np.ndarray:
     """M1 = J^-T M J^-1 (N, 6, 6) for poses (N, 6); pass ``J_inv`` to reuse inverses."""
     if J_inv is None:

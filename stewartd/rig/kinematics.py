@@ -75,7 +75,7 @@ class KinematicsSolver:
     answer, see :meth:`solve_forward`).
     """
 
-    def __init__(self, rig: "RigConfig"):
+    def __init__(self, rig: RigConfig):
         base, plat = rig.joints_m
         self.base_m = np.ascontiguousarray(base, dtype=float)  # (3, 6)
         self.platform_m = np.ascontiguousarray(plat, dtype=float)  # (3, 6)
@@ -326,27 +326,27 @@ def _as_pose(pose) -> np.ndarray:
 # -- module API (names used by the acceptance harness) -------------------------------------
 
 
-def inverse(rig: "RigConfig", pose) -> np.ndarray:
+def inverse(rig: RigConfig, pose) -> np.ndarray:
     """Inverse kinematics: the six leg lengths (m) at ``pose``."""
     return rig.solver.inverse(_as_pose(pose))
 
 
-def jacobian(rig: "RigConfig", pose) -> np.ndarray:
+def jacobian(rig: RigConfig, pose) -> np.ndarray:
     """The analytic Jacobian J (6, 6) of PAPER-NOTES section 2 at ``pose``."""
     return rig.solver.jacobian(_as_pose(pose))
 
 
-def jacobian_derivative(rig: "RigConfig", pose, pose_rate) -> np.ndarray:
+def jacobian_derivative(rig: RigConfig, pose, pose_rate) -> np.ndarray:
     """dJ/dt (6, 6) at ``pose`` moving at ``pose_rate`` (Euler-angle rates)."""
     return rig.solver.jacobian_and_derivative(_as_pose(pose), _as_pose(pose_rate))[2]
 
 
-def solve_forward(rig: "RigConfig", lengths, guess=None) -> ForwardResult:
+def solve_forward(rig: RigConfig, lengths, guess=None) -> ForwardResult:
     """Forward kinematics with its status; never raises for a failed solve."""
     return rig.solver.solve_forward(lengths, guess)
 
 
-def forward(rig: "RigConfig", lengths, guess=None) -> np.ndarray:
+def forward(rig: RigConfig, lengths, guess=None) -> np.ndarray:
     """Forward kinematics: the pose whose leg lengths are ``lengths``, by Newton-Raphson from
     ``guess`` (default: the neutral pose). Raises :class:`ForwardKinematicsError` when the solve
     does not converge to the configured tolerance; the error carries iterations and residual."""
@@ -358,12 +358,12 @@ def forward(rig: "RigConfig", lengths, guess=None) -> np.ndarray:
     return result.pose
 
 
-def inverse_many(rig: "RigConfig", poses) -> np.ndarray:
+def inverse_many(rig: RigConfig, poses) -> np.ndarray:
     """Leg lengths (N, 6) for poses (N, 6)."""
     return rig.solver.legs_many(poses)[0]
 
 
-def jacobian_many(rig: "RigConfig", poses) -> np.ndarray:
+def jacobian_many(rig: RigConfig, poses) -> np.ndarray:
     """Jacobians (N, 6, 6) for poses (N, 6)."""
     return rig.solver.jacobian_many(poses)
 

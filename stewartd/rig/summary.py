@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
 
 
-def rig_summary(rig: "RigConfig") -> dict:
+def rig_summary(rig: RigConfig) -> dict:
     """Plain data (JSON-ready, SI units) describing a validated rig."""
     neutral = np.zeros(6)
     lengths = inverse(rig, neutral)

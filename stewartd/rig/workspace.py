@@ -119,12 +119,12 @@ class WorkspaceReport:
         return tuple(out)
 
 
-def _leg_limits(rig: "RigConfig", margin_m: float | None) -> tuple[float, float]:
+def _leg_limits(rig: RigConfig, margin_m: float | None) -> tuple[float, float]:
     margin = rig.workspace.leg_margin_m if margin_m is None else float(margin_m)
     return rig.legs.min_length_m + margin, rig.legs.max_length_m - margin
 
 
-def check_poses(rig: "RigConfig", poses, margin_m: float | None = None) -> WorkspaceReport:
+def check_poses(rig: RigConfig, poses, margin_m: float | None = None) -> WorkspaceReport:
     """Check N poses (N, 6) at once. ``margin_m`` defaults to ``workspace.leg_margin_m``;
     pass 0 for the bare stroke."""
     poses = _as_poses(poses)
@@ -149,7 +149,7 @@ def check_poses(rig: "RigConfig", poses, margin_m: float | None = None) -> Works
                            rig.workspace.max_condition_number)
 
 
-def check_pose(rig: "RigConfig", pose, margin_m: float | None = None) -> PoseCheck:
+def check_pose(rig: RigConfig, pose, margin_m: float | None = None) -> PoseCheck:
     """Check one pose: which limits it breaks (legs with margin, axes, singularity) and by how
     much. A non-finite pose is refused outright."""
     pose = _as_pose(pose)
@@ -160,7 +160,7 @@ def check_pose(rig: "RigConfig", pose, margin_m: float | None = None) -> PoseChe
                      float(report.condition_number[0]))
 
 
-def sample_reachable(rig: "RigConfig", count: int, seed: int = 0, margin_m: float = 0.0,
+def sample_reachable(rig: RigConfig, count: int, seed: int = 0, margin_m: float = 0.0,
                      include_extremes: bool = True) -> np.ndarray:
     """``count`` reachable poses (count, 6): uniform in the box of pose limits, kept where
     :func:`check_poses` accepts them (bare stroke by default). With ``include_extremes``, the
@@ -193,7 +193,7 @@ def sample_reachable(rig: "RigConfig", count: int, seed: int = 0, margin_m: floa
     return np.concatenate(kept)[:count]
 
 
-def sample_boundary(rig: "RigConfig", count: int, seed: int = 0, margin_m: float = 0.0,
+def sample_boundary(rig: RigConfig, count: int, seed: int = 0, margin_m: float = 0.0,
                     iterations: int = 30, lattice: bool = True) -> np.ndarray:
     """Poses on the boundary of the reachable workspace: along rays from neutral, the farthest
     pose that :func:`check_poses` accepts, found by bisection to ``2**-iterations`` of the ray.

@@ -35,14 +35,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import structlog
 
+from stewartd.interfaces.messages import CommandRefused, Encoded
+from stewartd.interfaces.recording import FIELDS, TelemetryValueError, make_header
+from stewartd.interfaces.tap import TelemetryTap, stream_rows
+from stewartd.interfaces.unix_socket import CommandServer, Deferred
 from stewartd.runtime import shm
 from stewartd.runtime.loop import STATE_CODES, ControlLoop, State
 from stewartd.runtime.loop import CommandRefused as LoopRefused
-from stewartd.interfaces.messages import CommandRefused, Encoded
-from stewartd.interfaces.unix_socket import CommandServer, Deferred
 from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected
-from stewartd.interfaces.recording import FIELDS, TelemetryValueError, make_header
-from stewartd.interfaces.tap import TelemetryTap, stream_rows
 
 log = structlog.get_logger("stewartd")
 

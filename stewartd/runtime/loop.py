@@ -29,13 +29,20 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from stewartd.control.channels import ChannelMap
-from stewartd.errors import StewartdError
 from stewartd.control.estimator import VelocityEstimator
-from stewartd.rig.kinematics import inverse
-from stewartd.runtime.supervisor import (FAULT_CODES, CommandRejected, Fault, Reaction, Supervisor,
-                                 check_move, make_fault)
-from stewartd.runtime.planner import InlinePlanner, PlanRefused
 from stewartd.control.trajectory import LegTrajectory, Profile, smoothstep
+from stewartd.errors import StewartdError
+from stewartd.rig.kinematics import inverse
+from stewartd.runtime.planner import InlinePlanner, PlanRefused
+from stewartd.runtime.supervisor import (
+    FAULT_CODES,
+    CommandRejected,
+    Fault,
+    Reaction,
+    Supervisor,
+    check_move,
+    make_fault,
+)
 
 if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
@@ -102,7 +109,7 @@ class LiveMove:
 
     __slots__ = ("a", "b", "d", "duration_s", "rate_hz", "n", "y_end", "_solver")
 
-    def __init__(self, rig: "RigConfig", a, b, duration_s: float):
+    def __init__(self, rig: RigConfig, a, b, duration_s: float):
         from stewartd.control.trajectory import sample_times
 
         self.a = np.array(a, dtype=float)
@@ -117,7 +124,7 @@ class LiveMove:
     def __len__(self) -> int:
         return self.n
 
-    def check(self, rig: "RigConfig") -> None:
+    def check(self, rig: RigConfig) -> None:
         """Raise ``ValueError`` (saying which limit) when the move may not be made."""
         from stewartd.rig.kinematics import inverse_many, jacobian_many
 
@@ -153,7 +160,7 @@ class LiveMove:
         return y, J @ rate, J @ (ddS * d) + Jd @ rate, pose
 
 
-def settled_pose(rig: "RigConfig") -> np.ndarray:
+def settled_pose(rig: RigConfig) -> np.ndarray:
     """The parked pose: level, centred, each leg 5 mm above the supervisor's cushion margin."""
     target = rig.legs.min_length_m + rig.supervisor.cushion_margin_m + 0.005
     lo, hi = -rig.neutral_height_m * 0.9, 0.0
@@ -175,7 +182,7 @@ class CycleOutput:
 class ControlLoop:
     """The cycle and the states; ``cycle(t_s, lateness_s, missed_streak)`` once per period."""
 
-    def __init__(self, rig: "RigConfig", board, controller, estimator: VelocityEstimator | None = None,
+    def __init__(self, rig: RigConfig, board, controller, estimator: VelocityEstimator | None = None,
                  supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
                  planner=None, transfer_controller=None):
         self.rig = rig

@@ -29,13 +29,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stewartd.runtime import shm
-from stewartd.errors import StewartdError
 from stewartd.control.trajectory import LegTrajectory, Profile, check_trajectory, sample
+from stewartd.errors import StewartdError
+from stewartd.runtime import shm
 
 if TYPE_CHECKING:
-    from stewartd.rig.config import RigConfig
     from stewartd.control.design import Design
+    from stewartd.rig.config import RigConfig
 
 _FIELDS = ("t_s", "pose", "pose_rate", "pose_accel", "y_d", "yd_d", "ydd_d")
 _WIDTH = 1 + 6 * 6
@@ -91,12 +91,12 @@ class ProfileRecipe:
     start_pose: tuple
     uploads: tuple = ()
 
-    def build(self, rig: "RigConfig") -> "tuple[Profile, dict]":
+    def build(self, rig: RigConfig) -> tuple[Profile, dict]:
         """The profile and what the daemon needs of the scenario (``name``, ``excited_axes``,
         ``duration_s``). Raises ``ValueError`` (ScenarioError, TrajectoryError, PlanRefused)
         naming the key, line or field."""
-        from stewartd.studies.scenario import ScenarioError, check_rig, scenario_from_request
         from stewartd.control.trajectory import TrajectoryError
+        from stewartd.studies.scenario import ScenarioError, check_rig, scenario_from_request
 
         try:
             sc = (scenario_from_request(self.scenario) if isinstance(self.scenario, str)
@@ -130,12 +130,12 @@ class ProfileRecipe:
 class PlanResult:
     ticket: int
     traj: LegTrajectory | None
-    design: "Design | None"
+    design: Design | None
     error: str | None
     info: dict | None = None  #: a run's scenario: name, excited_axes, duration_s
 
 
-def plan_segment(rig: "RigConfig", profile: Profile) -> LegTrajectory:
+def plan_segment(rig: RigConfig, profile: Profile) -> LegTrajectory:
     """Sample an operator's motion at the loop rate and check it in full (a move's minimum
     duration, :func:`check_trajectory`: workspace with margin, axis limits, leg speed and
     acceleration). The loop's own engage, park and fade are never planned here
@@ -143,7 +143,7 @@ def plan_segment(rig: "RigConfig", profile: Profile) -> LegTrajectory:
     return plan_with_info(rig, profile)[0]
 
 
-def plan_with_info(rig: "RigConfig", profile) -> tuple[LegTrajectory, dict | None]:
+def plan_with_info(rig: RigConfig, profile) -> tuple[LegTrajectory, dict | None]:
     """:func:`plan_segment`, and for a :class:`ProfileRecipe` what it says of its scenario."""
     info = None
     if isinstance(profile, ProfileRecipe):
@@ -177,7 +177,7 @@ def plan_with_info(rig: "RigConfig", profile) -> tuple[LegTrajectory, dict | Non
     return traj, info
 
 
-def design_segment(rig: "RigConfig", traj: LegTrajectory, controller_name: str) -> "Design":
+def design_segment(rig: RigConfig, traj: LegTrajectory, controller_name: str) -> Design:
     """The robust law's bounds over the poses, speeds and accelerations of ``traj`` (what
     ``stewartctl sim`` designs for the same profile); refused when the law cannot use them."""
     from stewartd.control.controllers import controller_class
@@ -212,7 +212,7 @@ class InlinePlanner:
 
     inline = True
 
-    def __init__(self, rig: "RigConfig"):
+    def __init__(self, rig: RigConfig):
         self.rig = rig
         self._next = 1
         self._done: list[PlanResult] = []
@@ -258,11 +258,10 @@ _shm_dir = shm.shm_dir
 
 
 def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (runs in the child)
+    import signal
     import tomllib
 
     from stewartd.rig.config import parse_rig
-
-    import signal
 
     # a Ctrl-C or a SIGTERM to the process group is for the daemon, which parks and then
     # closes this process; the planner must still be there to plan that park
@@ -319,7 +318,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
         conn.send(("plan", ticket, path, design, error, info))
 
 
-def _mapped_trajectory(path: str, releaser: "shm.Releaser", on_closed) -> LegTrajectory:
+def _mapped_trajectory(path: str, releaser: shm.Releaser, on_closed) -> LegTrajectory:
     """The plan, mapped (no copy). When the loop drops it, its mapping is released a piece a
     cycle (:class:`stewartd.runtime.shm.Releaser`: unmapping 178 MB of locked pages at once, and
     freeing them, cost 40-65 ms in one cycle), then ``on_closed`` hands the file back."""
@@ -338,7 +337,7 @@ class ProcessPlanner:
     inline = False
 
     def __init__(self, config_text: str, source: str = "<daemon config>",
-                 releaser: "shm.Releaser | None" = None):
+                 releaser: shm.Releaser | None = None):
         import multiprocessing as mp
 
         #: releases the mapped plans a piece a cycle (the daemon steps it in its slack)

@@ -290,7 +290,7 @@ class MappedArray:
         self.array: np.ndarray | None = flat.reshape(shape, order="F" if fortran else "C")
 
     @classmethod
-    def create(cls, path: str, shape, dtype=np.float64) -> "MappedArray":
+    def create(cls, path: str, shape, dtype=np.float64) -> MappedArray:
         """Write a ``.npy`` header for ``shape``/``dtype`` into ``path`` (an existing empty file
         from :func:`new_path`, or a new one), size the file (sparse: nothing allocated) and map
         it read-write. Nothing is touched: a page is allocated (and locked, under mlockall) when
@@ -341,7 +341,7 @@ class MappedArray:
             self._fd = -1
             os.close(fd)
 
-    def __enter__(self) -> "MappedArray":
+    def __enter__(self) -> MappedArray:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -21,15 +21,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stewartd.studies import metrics
 from stewartd.control.controllers import controller_class
 from stewartd.control.design import Design, design_for
 from stewartd.control.estimator import VelocityEstimator
-from stewartd.runtime.loop import ControlLoop, State
-from stewartd.studies.scenario import Scenario, check_rig
-from stewartd.runtime.supervisor import Supervisor
 from stewartd.control.trajectory import check_trajectory, sample
 from stewartd.rig.workspace import AXES
+from stewartd.runtime.loop import ControlLoop, State
+from stewartd.runtime.supervisor import Supervisor
+from stewartd.studies import metrics
+from stewartd.studies.scenario import Scenario, check_rig
 
 if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
@@ -71,7 +71,7 @@ class _Unsupervised(Supervisor):
         return None
 
 
-def run_scenario(rig: "RigConfig", scenario: Scenario, controller: str | None = None,
+def run_scenario(rig: RigConfig, scenario: Scenario, controller: str | None = None,
                  seed: int = 0, duration_s: float | None = None, supervised: bool = True) -> SimResult:
     """The scenario through the control loop (``stewartd.runtime.loop.ControlLoop``, supervisor
     included) in lockstep: the plant starts hovering at neutral, the loop comes up to STANDBY,

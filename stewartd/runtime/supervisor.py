@@ -31,8 +31,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stewartd.errors import StewartdError
 from stewartd.control.trajectory import MIN_MOVE_PERIODS, quintic_move_limits
+from stewartd.errors import StewartdError
 from stewartd.rig.workspace import check_pose
 
 if TYPE_CHECKING:
@@ -106,7 +106,7 @@ class Limits:
     host_timeout_s: float
 
     @classmethod
-    def from_rig(cls, rig: "RigConfig") -> "Limits":
+    def from_rig(cls, rig: RigConfig) -> Limits:
         s = rig.supervisor
         return cls(s.cushion_margin_m, s.max_leg_speed_m_s, rig.workspace.max_leg_accel_m_s2,
                    s.chamber_max_pa, s.supply_min_pa, s.frozen_s, s.saturated_s,
@@ -114,7 +114,7 @@ class Limits:
                    s.host_timeout_s)
 
 
-def check_move(rig: "RigConfig", pose) -> None:
+def check_move(rig: RigConfig, pose) -> None:
     """Refuse a target pose that leaves the workspace (legs with margin, axes, singularity)."""
     pose = np.asarray(pose, dtype=float)
     if pose.shape != (6,) or not np.all(np.isfinite(pose)):
@@ -124,7 +124,7 @@ def check_move(rig: "RigConfig", pose) -> None:
         raise CommandRejected(f"pose refused: {result.describe()}")
 
 
-def check_move_duration(rig: "RigConfig", a, b, duration_s: float) -> None:
+def check_move_duration(rig: RigConfig, a, b, duration_s: float) -> None:
     """Refuse a quintic move (the loop's ``MoveProfile``) from pose ``a`` to pose ``b`` (m and
     rad) over ``duration_s`` that is shorter than
     :func:`~stewartd.control.trajectory.quintic_min_duration_s`: at that duration some leg would
@@ -169,7 +169,7 @@ class Supervisor:
 
     HISTORY_LEN = 200
 
-    def __init__(self, rig: "RigConfig", dt_s: float | None = None):
+    def __init__(self, rig: RigConfig, dt_s: float | None = None):
         self.rig = rig
         self.limits = Limits.from_rig(rig)
         self.dt_s = 1.0 / rig.loop.rate_hz if dt_s is None else dt_s

@@ -37,8 +37,8 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from stewartd.rig.config import NonNegative, Positive, Real, validation_problems
 from stewartd.errors import StewartdError
+from stewartd.rig.config import NonNegative, Positive, Real, validation_problems
 from stewartd.rig.workspace import AXES
 
 BUILT_IN = ("paper-angular", "paper-translational", "paper-angular-heavy", "prototype-angular")

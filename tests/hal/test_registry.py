@@ -11,8 +11,13 @@ import pytest
 
 import hal.registry
 from hal.base import BoardState, HALError
-from hal.registry import (BackendNotFound, BackendUnavailable, board_class, known_backends,
-                          open_board)
+from hal.registry import (
+    BackendNotFound,
+    BackendUnavailable,
+    board_class,
+    known_backends,
+    open_board,
+)
 from hal.sil.board import SilBoard
 
 REPO_ROOT = Path(__file__).resolve().parents[2]

@@ -236,7 +236,6 @@ def test_garbage_kinds_are_what_they_say():
     import struct
 
     from stewartd.interfaces.framing import BadFrame, FrameDecoder, FrameTooLarge
-
     from stewartd.interfaces.messages import RequestError, parse_request
 
     for kind in br.GARBAGE_KINDS:

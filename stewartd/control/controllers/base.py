@@ -18,15 +18,15 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 if TYPE_CHECKING:
-    from stewartd.rig.config import RigConfig
     from stewartd.control.design import Design
+    from stewartd.rig.config import RigConfig
 
 
 class Controller(ABC):
     name: ClassVar[str] = "abstract"
     needs_design: ClassVar[bool] = False
 
-    def __init__(self, rig: "RigConfig", design: "Design | None" = None):
+    def __init__(self, rig: RigConfig, design: Design | None = None):
         if self.needs_design and design is None:
             raise ValueError(f"controller {self.name} needs a design (stewartd.control.design.compute_design)")
         self.rig = rig

@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stewartd.rig.config import load_rig
 from stewartd.control.design import compute_design, nominal_M1
+from stewartd.rig.config import load_rig
 from stewartd.rig.dynamics import linkspace
 
 CONFIG = Path(__file__).resolve().parents[3] / "config"

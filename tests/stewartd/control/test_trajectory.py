@@ -12,10 +12,6 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from stewartd.rig import kinematics as kin
-from stewartd.errors import StewartdError
-from stewartd.runtime.loop import MoveProfile
-from stewartd.studies.scenario import load_scenario
 from stewartd.control.trajectory import (
     LEG_ROUNDING_ULPS,
     MIN_MOVE_PERIODS,
@@ -38,7 +34,11 @@ from stewartd.control.trajectory import (
     sample_times,
     smoothstep,
 )
+from stewartd.errors import StewartdError
+from stewartd.rig import kinematics as kin
 from stewartd.rig.workspace import AXES, check_poses, sample_reachable
+from stewartd.runtime.loop import MoveProfile
+from stewartd.studies.scenario import load_scenario
 
 EPS = np.finfo(float).eps
 

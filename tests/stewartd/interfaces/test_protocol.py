@@ -27,10 +27,17 @@ import numpy as np
 import pytest
 
 from stewartd.errors import StewartdError
-from stewartd.interfaces.messages import COMMANDS, CommandRefused, RequestError, parse_request
+from stewartd.interfaces.client import (
+    Connection,
+    DaemonNotRunning,
+    DaemonPermissionDenied,
+    DaemonRefused,
+    DaemonTimeout,
+    call,
+)
 from stewartd.interfaces.framing import BadFrame, FrameDecoder, FrameTooLarge, encode_frame
+from stewartd.interfaces.messages import COMMANDS, CommandRefused, RequestError, parse_request
 from stewartd.interfaces.unix_socket import CommandServer, Peer, ServerSetupError, SocketInUse
-from stewartd.interfaces.client import Connection, DaemonNotRunning, DaemonPermissionDenied, DaemonRefused, DaemonTimeout, call
 
 MOVES = {"engage", "park", "move", "run", "reset", "setpoint", "upload"}
 POSE = [0.01, -0.02, 0.05, 1.0, -2.0, 3.0]

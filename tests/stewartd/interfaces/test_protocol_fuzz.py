@@ -26,11 +26,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from stewartd.interfaces.framing import BadFrame, FrameDecoder, FrameTooLarge, Limits, check_structure, encode_frame
-
-from stewartd.interfaces.unix_socket import CommandServer
-
+from stewartd.interfaces.framing import (
+    BadFrame,
+    FrameDecoder,
+    FrameTooLarge,
+    Limits,
+    check_structure,
+    encode_frame,
+)
 from stewartd.interfaces.messages import RequestError, parse_request
+from stewartd.interfaces.unix_socket import CommandServer
 
 DAEMON = Limits(max_frame_bytes=65536)
 SETTINGS = settings(max_examples=300, deadline=None,

@@ -11,8 +11,17 @@ import numpy as np
 import pytest
 
 from stewartd.errors import StewartdError
-from stewartd.interfaces.recording import FIELDS, Recorder, Recording, TelemetryFormatError, TelemetryStateError, TelemetryValueError, column_names, read_recording
 from stewartd.interfaces.export import export_csv, plot_recording
+from stewartd.interfaces.recording import (
+    FIELDS,
+    Recorder,
+    Recording,
+    TelemetryFormatError,
+    TelemetryStateError,
+    TelemetryValueError,
+    column_names,
+    read_recording,
+)
 
 N_CYCLES = 1234
 FRAME = 250
@@ -380,7 +389,7 @@ def test_context_manager_writes_partial_frame_when_the_loop_raises(tmp_path):
         with Recorder(path, CONFIG, {}) as rec:
             for i in range(7):
                 rec.record(t_s=i)
-            1 / 0
+            raise ZeroDivisionError("a crash in the middle of a recording")
     assert len(read_recording(path)) == 7
 
 

@@ -18,9 +18,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stewartd.rig.config import (MAX_ID, MAX_RIG_FILE_BYTES, ParametricGeometry, RigConfig,
-                             load_rig, parse_rig, permitted_ids, system_problems)
 from stewartd.errors import ConfigError
+from stewartd.rig.config import (
+    MAX_ID,
+    MAX_RIG_FILE_BYTES,
+    ParametricGeometry,
+    RigConfig,
+    load_rig,
+    parse_rig,
+    permitted_ids,
+    system_problems,
+)
 from stewartd.rig.kinematics import inverse
 
 REPO_ROOT = Path(__file__).resolve().parents[3]

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stewartd.rig import kinematics as kin
 from stewartd.errors import ForwardKinematicsError
+from stewartd.rig import kinematics as kin
 from stewartd.rig.workspace import check_poses, sample_boundary, sample_reachable
 
 # Central differences with h = 1e-6 on lengths of about 1 m: truncation ~h^2 = 1e-12, rounding

@@ -17,7 +17,6 @@ import msgpack
 import pytest
 
 from stewartd.interfaces.client import Connection, DaemonRefused
-
 from stewartd.interfaces.framing import FrameDecoder, encode_frame
 from tests.conftest import REPO_ROOT
 from tests.stewartd.runtime.test_daemon_e2e import ctl, start, status, wait_for

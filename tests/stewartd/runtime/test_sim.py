@@ -11,10 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from stewartd.studies.scenario import load_scenario, parse_scenario
-from stewartd.runtime.sim import run_scenario
 from stewartd.control.trajectory import TrajectoryRefused
-
+from stewartd.runtime.sim import run_scenario
+from stewartd.studies.scenario import load_scenario, parse_scenario
 from tests.conftest import REPO_ROOT
 
 

@@ -10,12 +10,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from stewartd.control.trajectory import (
+    check_trajectory,
+    quintic_min_duration_s,
+    quintic_move_limits,
+    sample,
+)
 from stewartd.rig.config import parse_rig
 from stewartd.runtime.loop import MoveProfile
-from stewartd.runtime.supervisor import (CommandRejected, Reaction, Supervisor, check_move,
-                                 check_move_duration)
-from stewartd.control.trajectory import (check_trajectory, quintic_min_duration_s, quintic_move_limits,
-                                 sample)
+from stewartd.runtime.supervisor import (
+    CommandRejected,
+    Reaction,
+    Supervisor,
+    check_move,
+    check_move_duration,
+)
 
 
 def healthy(rig):

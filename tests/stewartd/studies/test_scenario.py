@@ -13,11 +13,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stewartd.rig.config import apply_overrides, load_rig
 from stewartd.errors import ConfigError
-from stewartd.studies.scenario import (BUILT_IN, ScenarioError, check_rig, load_scenario,
-                               parse_scenario)
+from stewartd.rig.config import apply_overrides, load_rig
 from stewartd.rig.workspace import AXES
+from stewartd.studies.scenario import (
+    BUILT_IN,
+    ScenarioError,
+    check_rig,
+    load_scenario,
+    parse_scenario,
+)
 
 CONFIG = Path(__file__).resolve().parents[3] / "config"
 MOTION_BED = CONFIG / "motion-bed.toml"
