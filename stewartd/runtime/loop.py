@@ -518,7 +518,7 @@ class ControlLoop:
         elif fault.reaction == Reaction.STOP:
             self._traj = None
             self._cancel(f"fault {fault.code}")
-        elif fault.code == "host_timeout":
+        elif fault.reaction == Reaction.FADE:
             a = self._current_pose_cmd()
             self._hold_here()
             self._segment_safe(MoveProfile(a, self.neutral, self.transfer_time_s(a, self.neutral)), State.FAULT)

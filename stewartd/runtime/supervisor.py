@@ -16,8 +16,9 @@ an impossible rate of change); FK failing to converge; controller saturated too 
 of missed deadlines; commanded and measured pose diverging; host command timeout.
 
 Each fault has a code, a message an operator understands, the values that tripped it and a
-reaction: ``hold`` (stop following commands, keep regulating where the platform is), ``park``
-(smooth return to the settled position), ``stop`` (valves at null, supply kept: the oil locks
+reaction: ``hold`` (stop following commands, keep regulating where the platform is), ``fade``
+(a smooth move to neutral under control, then hold there: the host that was streaming has gone
+quiet), ``park`` (smooth return to the settled position), ``stop`` (valves at null, supply kept: the oil locks
 the legs), ``estop`` (valves at null and the dump valve open). A sensor that cannot be trusted
 means the controller cannot be either: sensor faults stop rather than park.
 """
@@ -44,9 +45,10 @@ class Reaction(IntEnum):
 
     NONE = 0
     HOLD = 1
-    PARK = 2
-    STOP = 3
-    ESTOP = 4
+    FADE = 2
+    PARK = 3
+    STOP = 4
+    ESTOP = 5
 
 
 FAULT_CODES: dict[str, tuple[Reaction, str]] = {
@@ -62,7 +64,7 @@ FAULT_CODES: dict[str, tuple[Reaction, str]] = {
     "saturated": (Reaction.PARK, "valves saturated for {seconds:.2f} s (limit {limit_s:.2f} s)"),
     "deadline_streak": (Reaction.PARK, "{streak} control cycles missed their deadline in a row (limit {limit})"),
     "divergence": (Reaction.PARK, "measured pose is {error_mm:.1f} mm / {error_deg:.2f} deg from the command (limit {limit_mm:.1f} mm / {limit_deg:.2f} deg)"),
-    "host_timeout": (Reaction.HOLD, "no command from the host for {seconds:.2f} s: fading to neutral"),
+    "host_timeout": (Reaction.FADE, "no command from the host for {seconds:.2f} s: fading to neutral"),
     "controller_nonfinite": (Reaction.STOP, "the controller produced a non-finite output"),
 }
 

@@ -246,7 +246,7 @@ def test_a_silent_streaming_host_fades_to_neutral(daemon):
             conn.request("setpoint", {"pose": [0, 0, 0.08, 0, 0, 0]})
     # the host went quiet: within the (simulated) host timeout plus the fade, back at neutral
     st = wait_for(sock, lambda st: st["state"] == "FAULT", 60)
-    assert st["faults"][0]["code"] == "host_timeout" and st["faults"][0]["reaction"] == "hold"
+    assert st["faults"][0]["code"] == "host_timeout" and st["faults"][0]["reaction"] == "fade"
     assert st["valve_v"] != [0.0] * 6 or st["busy"]  # under control, not valves at null
     st = wait_for(sock, lambda st: not st["busy"], 60)
     assert max(abs(x) for x in st["pose"]) < 0.003 and not st["streaming"]

@@ -124,6 +124,8 @@ def test_host_timeout_fades(motion_bed):
     n = int(motion_bed.supervisor.host_timeout_s * motion_bed.loop.rate_hz)
     faults = [check(sup, watch_host=True) for _ in range(n + 1)]
     assert faults[-1].code == "host_timeout" and all(f is None for f in faults[:-2])
+    # its own reaction: more than a hold (it moves, to neutral), less than a park
+    assert faults[-1].reaction is Reaction.FADE and Reaction.HOLD < Reaction.FADE < Reaction.PARK
     sup.host_seen()
     assert check(sup, watch_host=True) is None
 
