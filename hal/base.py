@@ -66,6 +66,9 @@ class Board(ABC):
     """A DAQ board behind the HAL. Subclasses set ``name`` and fill the hooks."""
 
     name: ClassVar[str] = "abstract"
+    #: True for a board on the simulated clock: time moves only when :meth:`advance` is called
+    #: (the lockstep clock); a hardware board runs on its own clock and leaves it False
+    lockstep: ClassVar[bool] = False
 
     def __init__(self, rig: RigConfig):
         self.rig = rig
@@ -100,6 +103,10 @@ class Board(ABC):
         if self.state in (BoardState.ACTIVE, BoardState.INACTIVE):
             self._close()
         self.state = BoardState.FINALIZED
+
+    def advance(self, dt_s: float) -> None:
+        """The lockstep clock's tick (simulated boards only)."""
+        raise BoardStateError(f"{self.name}: this board runs on its own clock, not in lockstep")
 
     def __enter__(self) -> Board:
         return self

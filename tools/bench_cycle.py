@@ -39,9 +39,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stewartd.cli.daemon import build  # noqa: E402
 from stewartd.control.trajectory import sample  # noqa: E402
 from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.runtime.assembly import assemble  # noqa: E402
 from stewartd.runtime.loop import State  # noqa: E402
 from stewartd.studies.scenario import load_scenario  # noqa: E402
 
@@ -69,7 +69,7 @@ def _prepare(config: str, controller: str | None, scenario: str, design: str):
     (``design_for``, as ``stewartctl sim`` does), not only for the run."""
     overrides = [f'controller.name="{controller}"'] if controller else None
     rig = load_rig(config, overrides)
-    loop = build(rig, "sil")
+    loop = assemble(rig, "sil").loop
     board = loop.board
     dt = loop.dt_s
     sc = load_scenario(scenario)

@@ -16,6 +16,7 @@ from hal.sil.plant import Fault, HydraulicPlant, PlantOverrides
 
 class SilBoard(Board):
     name = "sil"
+    lockstep = True
 
     def __init__(self, rig, seed: int = 0, overrides: PlantOverrides | None = None,
                  initial_pose=None, faults: tuple[Fault, ...] = ()):
@@ -35,6 +36,17 @@ class SilBoard(Board):
     def _write(self, valve_v, dump_open):
         self._pending = valve_v.copy()
         self._dump = dump_open
+
+    @property
+    def truth(self):
+        """The simulated world's state (``PlantTruth``): for tests and for studies that set
+        the measured against the true; the loop never sees it."""
+        return self.plant.truth
+
+    @property
+    def active_faults(self) -> list:
+        """The plant faults that have started so far."""
+        return list(self.plant.active_faults)
 
     def advance(self, dt_s: float) -> None:
         """Step the plant by ``dt_s`` with the last written command (lockstep clock)."""

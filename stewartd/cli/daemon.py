@@ -43,59 +43,6 @@ def parse_sil_fault(text: str):
     return Fault(kind, at_s, leg, offset)
 
 
-def build(rig, backend: str, seed: int = 0, faults=()):
-    """Board, controller and loop for ``rig`` (the daemon and the tests share this)."""
-    import numpy as np
-    import structlog
-
-    from hal.registry import open_board
-    from stewartd.control.controllers import controller_class
-    from stewartd.control.design import compute_design
-    from stewartd.rig.workspace import sample_reachable
-    from stewartd.runtime.loop import ControlLoop, settled_pose
-
-    options = ({"seed": seed, "initial_pose": settled_pose(rig), "faults": tuple(faults)}
-               if backend == "sil" else {})
-    board = open_board(backend, rig, **options)
-    board.activate()
-    cls = controller_class(rig.controller.name)
-    design = None
-    if cls.needs_design:
-        # The daemon's standing design (moves, holds, setpoints, engage and park): the inner
-        # 20 % of the pose limits (where Assumption 2 holds on the reference rigs; over the
-        # whole workspace it does not) and the path of its own engage and park between the
-        # settled pose and neutral, with the leg speed and acceleration bounds of that move.
-        # A `run` gets a design of its own profile (stewartd.runtime.planner).
-        from stewartd.control.trajectory import sample
-        from stewartd.runtime.loop import MoveProfile
-
-        probe = ControlLoop(rig, board, controller_class("pd")(rig))
-        start = settled_pose(rig)
-        traj = sample(rig, MoveProfile(start, np.zeros(6), probe.transfer_time_s(start, np.zeros(6))),
-                      rig.loop.rate_hz)
-        v_max = float(np.linalg.norm(traj.yd_d, axis=1).max())
-        a_max = float(np.linalg.norm(traj.ydd_d, axis=1).max())
-        inner = np.concatenate([np.zeros((1, 6)), 0.2 * sample_reachable(rig, 300, seed=0)])
-        path = traj.pose[:: max(1, len(traj) // 50)]
-        design = compute_design(rig, poses=np.concatenate([inner, path]), v_max=v_max, a_max=a_max,
-                                samples=300, velocity_samples=200)
-        try:
-            controller = cls(rig, design)
-        except ValueError as err:
-            # robust-lyapunov needs Assumption 2, which fails on the way up from the settled
-            # pose (lambda_E 1.86 on the motion bed): PD moves the platform between settled
-            # and neutral, the law (designed for the inner region) does everything engaged
-            design = compute_design(rig, poses=inner, v_max=v_max, a_max=a_max, samples=300,
-                                    velocity_samples=200)
-            structlog.get_logger("stewartd").info(
-                "transfer_controller", law=cls.name, transfer="pd",
-                reason=f"{err}; engage, park and fault moves use pd")
-            return ControlLoop(rig, board, cls(rig, design), transfer_controller=controller_class("pd")(rig))
-    else:
-        controller = cls(rig, design)
-    return ControlLoop(rig, board, controller)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="stewartd", description="Stewart-platform control daemon")
     parser.add_argument("--config", required=True, help="rig configuration (TOML)")
@@ -128,11 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     _configure_logging()
     import structlog
 
+    from stewartd.runtime.assembly import assemble
     from stewartd.runtime.daemon import Daemon, open_server
 
     # Start-up order: the single-instance lock and the socket first, and only then the board:
     # a second daemon must fail before it touches the hardware of the first.
-    server = lock = None
+    server = lock = planner = None
     try:
         lock = take_lock(args.socket)
         server = open_server(rig, args.socket)
@@ -140,18 +88,25 @@ def main(argv: list[str] | None = None) -> int:
         if removed:
             structlog.get_logger("stewartd").info("stale_files_removed", files=removed)
         faults = [parse_sil_fault(f) for f in args.sil_fault]
-        with answering_starting(server):  # building takes seconds (a cold numba cache: 20 s)
-            loop = build(rig, args.backend, args.seed, faults)
-        structlog.get_logger("stewartd").info("board_opened", backend=args.backend,
-                                              lock=f"{args.socket}.lock")
         config_text = read_rig_text(args.config)
+        planner = None
         if args.clock == "realtime":
             # plans (tens to hundreds of ms each) are made in a child process, off the loop
             from stewartd.runtime.planner import ProcessPlanner
 
-            loop.planner = ProcessPlanner(config_text, args.config)
-        daemon = Daemon(rig, loop, server, clock=args.clock, config_text=config_text)
+            planner = ProcessPlanner(config_text, args.config)
+        with answering_starting(server):  # building takes seconds (a cold numba cache: 20 s)
+            assembly = assemble(rig, args.backend, seed=args.seed, faults=faults, planner=planner,
+                                lockstep=args.clock == "lockstep")
+        log = structlog.get_logger("stewartd")
+        if assembly.transfer:
+            log.info("transfer_controller", law=rig.controller.name, transfer="pd",
+                     reason=assembly.transfer)
+        log.info("board_opened", backend=args.backend, lock=f"{args.socket}.lock")
+        daemon = Daemon(assembly, server, clock=args.clock, config_text=config_text)
     except (OSError, ValueError, ConfigError) as err:
+        if planner is not None:
+            planner.close()
         if server is not None:
             server.close()
         if lock is not None:

@@ -40,7 +40,8 @@ from stewartd.interfaces.recording import FIELDS, TelemetryValueError, make_head
 from stewartd.interfaces.tap import TelemetryTap, stream_rows
 from stewartd.interfaces.unix_socket import CommandServer, Deferred
 from stewartd.runtime import shm
-from stewartd.runtime.loop import STATE_CODES, ControlLoop, State
+from stewartd.runtime.assembly import Assembly
+from stewartd.runtime.loop import STATE_CODES, State
 from stewartd.runtime.loop import CommandRefused as LoopRefused
 from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected
 
@@ -237,10 +238,14 @@ class _Upload:
 
 
 class Daemon:
-    def __init__(self, rig, loop: ControlLoop, socket_path: str | CommandServer, clock: str = "realtime",
+    def __init__(self, assembly: Assembly, socket_path: str | CommandServer, clock: str = "realtime",
                  config_text: str = ""):
-        self.rig = rig
-        self.loop = loop
+        if clock == "lockstep" and not assembly.lockstep:
+            raise ValueError(f"the lockstep clock drives a simulated board only; "
+                             f"{assembly.board.name!r} runs on its own clock")
+        self.assembly = assembly
+        self.rig = rig = assembly.rig
+        self.loop = loop = assembly.loop
         self.clock = clock
         self.config_text = config_text
         self.period_s = 1.0 / rig.loop.rate_hz
@@ -562,9 +567,7 @@ class Daemon:
 
     def _parking_now(self) -> bool:
         """On its way to the settled pose (a park, or a fault's park)."""
-        loop = self.loop
-        return loop.busy and (loop.state is State.PARKING
-                              or (loop.state is State.FAULT and loop._after is State.STANDBY))
+        return self.loop.parking
 
     # -- the clock ------------------------------------------------------------------------------
 
@@ -573,9 +576,8 @@ class Daemon:
         if loop.plans_done:
             self._plans_answered()
         if self.subscriptions:
-            y_sp = loop._y_sp if loop._y_sp is not None else loop.y_m
             if self.tap.store(loop.t_s, STATE_CODES[loop.state], self._last_compute_s,
-                              self._last_lateness_s, loop.fault_mask, loop.pose_cmd, y_sp,
+                              self._last_lateness_s, loop.fault_mask, loop.pose_cmd, loop.y_setpoint,
                               loop.y_m, loop.y_dot, loop.pose_meas, loop.volts, loop.pressures_pa):
                 self._publish()
         if self._run is not None:
@@ -649,7 +651,7 @@ class Daemon:
                 st.cycles += 1
                 self._last_compute_s, self._last_lateness_s = compute, lateness
                 if self.clock == "lockstep":
-                    board.advance(self.period_s)
+                    self.assembly.advance()
                     self.server.poll(0.0002)
                     self._after_cycle()
                     if len(self.releaser):
@@ -661,8 +663,8 @@ class Daemon:
                 slack = (next_ns - now) / 1e9
                 if slack > 0.0002:  # the socket gets a share of the slack, never all of it
                     st.serve.add(self.server.poll(min(_SERVE_SHARE * slack, _SERVE_BUDGET_S)).elapsed_s)
-                if hasattr(board, "advance"):
-                    board.advance(self.period_s)  # the simulated rig runs in real time too
+                if self.assembly.lockstep:
+                    self.assembly.advance()  # the simulated rig runs in real time too
                 self._after_cycle()
                 # one bounded piece of a large release (p99 ~150 us) when the slack allows it
                 if len(self.releaser) and time.monotonic_ns() < next_ns - _RELEASE_GUARD_NS:

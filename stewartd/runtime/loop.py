@@ -160,6 +160,17 @@ class LiveMove:
         return y, J @ rate, J @ (ddS * d) + Jd @ rate, pose
 
 
+def transfer_time_s(rig: RigConfig, a, b) -> float:
+    """Time for a quintic move from pose a to pose b that the hydraulics can follow: no leg
+    faster than the workspace's leg speed limit, and the oil for all six legs within 80 %
+    of the pump's flow at the move's peak (the quintic peaks at 1.875x its mean speed)."""
+    h = rig.hydraulics
+    dy = np.abs(inverse(rig, b) - inverse(rig, a))
+    t_speed = 1.875 * dy.max() / rig.workspace.max_leg_speed_m_s
+    t_pump = 1.875 * float(dy.sum()) * h.piston_area_m2 / (0.8 * h.pump_flow_m3_s)
+    return max(rig.supervisor.engage_s, t_speed, t_pump)
+
+
 def settled_pose(rig: RigConfig) -> np.ndarray:
     """The parked pose: level, centred, each leg 5 mm above the supervisor's cushion margin."""
     target = rig.legs.min_length_m + rig.supervisor.cushion_margin_m + 0.005
@@ -320,14 +331,7 @@ class ControlLoop:
                                 result.info))
 
     def transfer_time_s(self, a, b) -> float:
-        """Time for a quintic move from pose a to pose b that the hydraulics can follow: no leg
-        faster than the workspace's leg speed limit, and the oil for all six legs within 80 %
-        of the pump's flow at the move's peak (the quintic peaks at 1.875x its mean speed)."""
-        h = self.rig.hydraulics
-        dy = np.abs(inverse(self.rig, b) - inverse(self.rig, a))
-        t_speed = 1.875 * dy.max() / self.rig.workspace.max_leg_speed_m_s
-        t_pump = 1.875 * float(dy.sum()) * h.piston_area_m2 / (0.8 * h.pump_flow_m3_s)
-        return max(self.rig.supervisor.engage_s, t_speed, t_pump)
+        return transfer_time_s(self.rig, a, b)
 
     def _current_pose_cmd(self) -> np.ndarray:
         return self.pose_cmd.copy()
@@ -494,6 +498,23 @@ class ControlLoop:
     def busy(self) -> bool:
         """Following a segment, or waiting for one to be planned."""
         return self._traj is not None or self._pending is not None
+
+    @property
+    def y_setpoint(self) -> np.ndarray:
+        """The leg lengths the controller follows this cycle (the measured ones before the
+        first setpoint). Read-only: a view the loop overwrites next cycle."""
+        return self._y_sp if self._y_sp is not None else self.y_m
+
+    @property
+    def active_controller(self):
+        """The law in charge this cycle: the configured one, a run's own, or the transfer law."""
+        return self._active
+
+    @property
+    def parking(self) -> bool:
+        """On its way to the settled pose: a park, or a fault's park."""
+        return self.busy and (self.state is State.PARKING
+                              or (self.state is State.FAULT and self._after is State.STANDBY))
 
     @property
     def trajectory(self) -> LegTrajectory | None:

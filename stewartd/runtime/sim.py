@@ -23,11 +23,10 @@ import numpy as np
 
 from stewartd.control.controllers import controller_class
 from stewartd.control.design import Design, design_for
-from stewartd.control.estimator import VelocityEstimator
 from stewartd.control.trajectory import check_trajectory, sample
 from stewartd.rig.workspace import AXES
-from stewartd.runtime.loop import ControlLoop, State
-from stewartd.runtime.supervisor import Supervisor
+from stewartd.runtime.assembly import assemble
+from stewartd.runtime.loop import State
 from stewartd.studies import metrics
 from stewartd.studies.scenario import Scenario, check_rig
 
@@ -63,43 +62,25 @@ class SimResult:
     summary: dict = field(default_factory=dict)
 
 
-class _Unsupervised(Supervisor):
-    """For studies of unstable settings only (``supervised=False``): setpoints are still rate
-    limited, but no fault is ever raised, so a limit cycle can be measured to the end."""
-
-    def check_cycle(self, *args, **kwargs):
-        return None
-
-
 def run_scenario(rig: RigConfig, scenario: Scenario, controller: str | None = None,
                  seed: int = 0, duration_s: float | None = None, supervised: bool = True) -> SimResult:
     """The scenario through the control loop (``stewartd.runtime.loop.ControlLoop``, supervisor
     included) in lockstep: the plant starts hovering at neutral, the loop comes up to STANDBY,
     engages (at neutral already: a short settle), then runs the profile. The record's time is
     measured from the start of the profile."""
-    from hal.sil.board import SilBoard
-
     check_rig(scenario, rig)
     name = controller or rig.controller.name
     cls = controller_class(name)
-    dt = 1.0 / rig.loop.rate_hz
     run_s = scenario.duration_s if duration_s is None else duration_s
     profile = scenario.build_profile(rig.trajectory.ramp_s, run_s)
     traj = sample(rig, profile, rig.loop.rate_hz)
     check_trajectory(rig, traj)  # raises before anything moves
     design = design_for(rig, traj) if cls.needs_design else None
-    ctl = cls(rig, design)
-    board = SilBoard(rig, seed=seed, overrides=scenario.plant_overrides(),
-                     faults=scenario.plant_faults(), initial_pose=np.zeros(6))
-    board.configure()
-    board.activate()
-    sup = Supervisor(rig, dt) if supervised else _Unsupervised(rig, dt)
-    loop = ControlLoop(rig, board, ctl, VelocityEstimator(rig, dt), sup)
-    plant = board.plant
-
-    def step():
-        loop.cycle()
-        board.advance(dt)
+    assembly = assemble(rig, "sil", controller=name, design=design, seed=seed,
+                        overrides=scenario.plant_overrides(), faults=scenario.plant_faults(),
+                        initial_pose=np.zeros(6), supervised=supervised, lockstep=True)
+    loop, board, step = assembly.loop, assembly.board, assembly.step
+    ctl = loop.controller
 
     while loop.state is State.OFF:
         step()
@@ -119,18 +100,18 @@ def run_scenario(rig: RigConfig, scenario: Scenario, controller: str | None = No
         loop.cycle()
         rec.compute_s[k] = clock() - c0
         rec.y_m[k] = loop.y_m
-        rec.y_d[k] = loop._y_sp if loop._y_sp is not None else loop.y_m
+        rec.y_d[k] = loop.y_setpoint
         rec.valve_v[k] = loop.volts
         rec.pose_cmd[k] = loop.pose_cmd
         rec.pose_meas[k] = loop.pose_meas
-        truth = plant.truth
+        truth = board.truth
         rec.y_true[k] = truth.leg_lengths_m
         rec.pose_true[k] = truth.pose
         rec.supply_pa[k] = truth.supply_pa
-        board.advance(dt)
-    board.close()
+        assembly.advance()
+    assembly.close()
     result = SimResult(name, scenario.name, rec, design)
-    result.summary = summarise(rig, scenario, result, ctl, run_s, plant)
+    result.summary = summarise(rig, scenario, result, ctl, run_s, board)
     result.summary["faults"] = [f.as_dict() for f in loop.supervisor.history]
     result.summary["final_state"] = loop.state.value
     result.summary["profile_start_s"] = t0
@@ -141,12 +122,12 @@ def _axis_scale(axis: str) -> float:
     return math.degrees(1.0) if axis in ANGULAR else 1.0
 
 
-def summarise(rig, scenario, result: SimResult, ctl, run_s: float, plant) -> dict:
+def summarise(rig, scenario, result: SimResult, ctl, run_s: float, board) -> dict:
     rec = result.record
     t = rec.t_s
     out: dict = {"controller": result.controller, "scenario": scenario.name,
                  "faults": [], "plant_faults": [{"kind": f.kind, "at_s": f.at_s, "leg": f.leg}
-                                                for f in plant.active_faults]}
+                                                for f in board.active_faults]}
     q = np.percentile(rec.compute_s, [50, 99])
     out["timing"] = {"p50": float(q[0]), "p99": float(q[1]), "max": float(rec.compute_s.max()),
                      "compute_p50_s": float(q[0]), "compute_p99_s": float(q[1]),
