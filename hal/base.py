@@ -46,6 +46,11 @@ class BoardIOError(HALError, OSError):
     """Raised when the board cannot be reached or answers garbage (drivers)."""
 
 
+class BoardTimeout(BoardIOError, TimeoutError):
+    """Raised by :meth:`Board.read` when the board does not answer within
+    :attr:`Board.read_timeout_s`."""
+
+
 class BoardState(Enum):
     UNCONFIGURED = "unconfigured"
     INACTIVE = "inactive"
@@ -78,6 +83,9 @@ class Board(ABC):
         self._null = np.zeros(6)
         self.writes = 0
         self.refused_writes = 0
+        #: the longest a read may take: half a control period. A backend that cannot answer
+        #: in it raises :class:`BoardTimeout` rather than wait (the loop's cycle must end)
+        self.read_timeout_s = 0.5 / rig.loop.rate_hz
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -103,6 +111,19 @@ class Board(ABC):
         if self.state in (BoardState.ACTIVE, BoardState.INACTIVE):
             self._close()
         self.state = BoardState.FINALIZED
+
+    def reopen(self) -> None:
+        """Close and open the device again, valves nulled, back to ACTIVE: the loop's ``reset``
+        after a board error, only from a safe state (valves at null, nothing under control)."""
+        if self.state not in (BoardState.ACTIVE, BoardState.INACTIVE):
+            raise BoardStateError(f"{self.name}: reopen() needs INACTIVE or ACTIVE, board is {self.state.name}")
+        self._reopen()
+        self.state = BoardState.ACTIVE
+
+    def _reopen(self) -> None:
+        """Hook of :meth:`reopen`. Default: ``_close`` then ``_open``."""
+        self._close()
+        self._open()
 
     def advance(self, dt_s: float) -> None:
         """The lockstep clock's tick (simulated boards only)."""

@@ -29,7 +29,10 @@ if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
 
 ATMOSPHERE_PA = 101325.0
-FAULT_KINDS = ("lvdt_break", "lvdt_stuck", "valve_stuck", "supply_loss", "noise_burst")
+FAULT_KINDS = ("lvdt_break", "lvdt_stuck", "valve_stuck", "supply_loss", "noise_burst",
+               "board_read_error", "board_timeout")
+#: faults of the board's link, not of the physics: the SIL board acts on them (hal.sil.board)
+BOARD_FAULTS = ("board_read_error", "board_timeout")
 _LEG_FAULTS = ("lvdt_break", "lvdt_stuck", "valve_stuck")
 
 
@@ -68,7 +71,8 @@ class Fault:
     frozen at its value when the fault starts), ``valve_stuck`` (leg's spool stuck at
     ``offset_v`` of command, whatever is written), ``supply_loss`` (pump stops; the accumulator
     and the supply pressure then drain), ``noise_burst`` (extra Gaussian noise of ``rms_v`` on
-    every AD channel for ``duration_s``).
+    every AD channel for ``duration_s``), ``board_read_error`` and ``board_timeout`` (the
+    board's link: every read fails, or times out, for ``duration_s``; the physics goes on).
     """
 
     kind: str
@@ -88,6 +92,8 @@ class Fault:
                 raise PlantError(f"fault {self.kind}: leg must be 1..6, got {self.leg!r}")
         if self.kind == "noise_burst" and not (self.duration_s > 0 and self.rms_v > 0):
             raise PlantError("fault noise_burst needs duration_s > 0 and rms_v > 0")
+        if self.kind in BOARD_FAULTS and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise PlantError(f"fault {self.kind} needs duration_s > 0, got {self.duration_s!r}")
         if not math.isfinite(self.offset_v):
             raise PlantError(f"fault {self.kind}: offset_v must be finite")
 

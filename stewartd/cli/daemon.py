@@ -30,17 +30,20 @@ def _configure_logging() -> None:
 
 
 def parse_sil_fault(text: str):
-    """``KIND:AT_S[:LEG[:OFFSET_V]]`` (e.g. ``lvdt_break:12.5:3``) to a plant Fault."""
+    """``KIND:AT_S[+DURATION_S][:LEG[:OFFSET_V]]`` to a plant Fault: ``lvdt_break:12.5:3`` (leg 3's
+    LVDT breaks at 12.5 s), ``board_read_error:5+2`` (the board's reads fail from 5 s for 2 s)."""
     from hal.sil import Fault
 
     parts = text.split(":")
     try:
-        kind, at_s = parts[0], float(parts[1])
+        kind = parts[0]
+        at, _, duration = parts[1].partition("+")
+        at_s, duration_s = float(at), float(duration) if duration else 0.0
         leg = int(parts[2]) if len(parts) > 2 and parts[2] else None
         offset = float(parts[3]) if len(parts) > 3 else 0.0
     except (IndexError, ValueError):
-        raise ValueError(f"--sil-fault {text!r}: expected KIND:AT_S[:LEG[:OFFSET_V]]") from None
-    return Fault(kind, at_s, leg, offset)
+        raise ValueError(f"--sil-fault {text!r}: expected KIND:AT_S[+DURATION_S][:LEG[:OFFSET_V]]") from None
+    return Fault(kind, at_s, leg, offset, duration_s)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--socket", default=DEFAULT_SOCKET, help=f"command socket (default {DEFAULT_SOCKET})")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="SIL plant seed")
-    parser.add_argument("--sil-fault", action="append", default=[], metavar="KIND:AT_S[:LEG]",
+    parser.add_argument("--sil-fault", action="append", default=[], metavar="KIND:AT_S[+DURATION_S][:LEG]",
                         help="rehearsals and tests: inject a plant fault at a simulated time")
     parser.add_argument("--check", action="store_true",
                         help="validate the configuration, print the rig summary and exit")

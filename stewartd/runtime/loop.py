@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hal.base import BoardIOError, BoardStateError, BoardTimeout
 from stewartd.control.channels import ChannelMap
 from stewartd.control.estimator import VelocityEstimator
 from stewartd.control.trajectory import LegTrajectory, Profile, smoothstep
@@ -240,6 +241,8 @@ class ControlLoop:
         self.volts = np.zeros(6)
         self.dump_open = False
         self.cycles = 0
+        #: board errors since start: reads and writes that failed, timeouts among them, the last
+        self.board_errors: dict = {"read": 0, "write": 0, "timeouts": 0, "last": None}
         self.t_s = 0.0
         self._zero = np.zeros(6)
         self._fk_guess = self.settled.copy()
@@ -408,6 +411,14 @@ class ControlLoop:
     def reset(self) -> None:
         if self.state not in (State.FAULT, State.ESTOP):
             raise CommandRefused(self.state, "reset clears FAULT or ESTOP")
+        if self.fault is not None and self.fault.code == "board_io":
+            # valves at null since the fault (its reaction stops): safe to reopen the board
+            try:
+                self.board.reopen()
+                self.board.read()
+            except (BoardIOError, BoardStateError) as err:
+                self.board_errors["last"] = f"reopen: {err}"
+                raise CommandRefused(self.state, f"the board still fails: {err}") from None
         if self.fault is not None and self.fault.reaction >= Reaction.STOP and self._cause_present():
             raise CommandRefused(self.state, f"the cause is still there: {self.fault.message}")
         regulating = self.regulating_fault
@@ -524,7 +535,11 @@ class ControlLoop:
     # -- the cycle ---------------------------------------------------------------------------
 
     def _cause_present(self) -> bool:
-        return bool(self.supervisor.railed(self.board.read().volts).any())
+        try:
+            volts = self.board.read().volts
+        except BoardIOError as err:
+            raise CommandRefused(self.state, f"the board fails: {err}") from None
+        return bool(self.supervisor.railed(volts).any())
 
     def _latch(self, fault: Fault) -> None:
         if self.state is State.ESTOP:
@@ -584,7 +599,10 @@ class ControlLoop:
         if self._pending is not None and not self.planner.inline:
             self._poll_plan()
         board = self.board
-        sample_ad = board.read()
+        try:
+            sample_ad = board.read()
+        except BoardIOError as err:
+            return self._board_failed("read", err)
         self.t_s = t_s = sample_ad.time_s
         v = sample_ad.volts
         channels = self.channels
@@ -665,7 +683,7 @@ class ControlLoop:
             self._active = controller
             volts = controller.update(y, yd, self._y_sp, yd_d, ydd_d)
             if controller.nonfinite_cycles and not np.all(np.isfinite(volts)):
-                self._latch(make_fault("controller_nonfinite", t_s))
+                self._raise_fault(make_fault("controller_nonfinite", t_s))
                 volts = self._zero
         else:
             volts = self._zero
@@ -675,9 +693,45 @@ class ControlLoop:
                 self.state = _STANDBY
         out = self.volts
         out[:] = volts
-        board.write(out, self.dump_open)
+        try:
+            board.write(out, self.dump_open)
+        except BoardIOError as err:
+            self._board_failed("write", err)
+            return CycleOutput(out, self.dump_open)
         self.cycles += 1
         return CycleOutput(out, self.dump_open)
+
+    def _raise_fault(self, fault: Fault) -> None:
+        """A fault the loop itself finds: recorded, and latched unless a worse one holds."""
+        self.supervisor.record(fault)
+        if self.state is not State.FAULT and self.state is not State.ESTOP:
+            self._latch(fault)
+        elif self.fault is not None and fault.reaction > self.fault.reaction:
+            self._latch(fault)
+
+    def _board_failed(self, op: str, err: BoardIOError) -> CycleOutput:
+        """A board error or timeout (ros2_control's read/write error return): counted, the
+        fault ``board_io`` latched (its reaction stops: valves at null), and the valves nulled
+        now if the board still takes writes; what it does not take its own watchdog does.
+        The cycle ends here: without a sample there is nothing to control with."""
+        errors = self.board_errors
+        errors[op] += 1
+        if isinstance(err, BoardTimeout):
+            errors["timeouts"] += 1
+        errors["last"] = f"{op}: {err}"
+        count = errors["read"] + errors["write"]
+        if self.fault is None or self.fault.code != "board_io":
+            self._raise_fault(make_fault("board_io", self.t_s + self.dt_s, op=op,
+                                         error=str(err)[:200], count=count))
+        self.volts[:] = 0.0
+        if op == "read":
+            try:
+                self.board.write(self.volts, self.dump_open)
+            except BoardIOError as werr:
+                errors["write"] += 1
+                errors["last"] = f"write: {werr}"
+        self.cycles += 1
+        return CycleOutput(self.volts, self.dump_open)
 
     @property
     def fault_mask(self) -> int:
@@ -690,4 +744,5 @@ class ControlLoop:
                 "pressures_pa": self.pressures_pa.tolist(), "valve_v": self.volts.tolist(),
                 "dump_open": self.dump_open, "busy": self.busy, "streaming": self.streaming,
                 "faults": [self.fault.as_dict()] if self.fault else [],
+                "board_errors": dict(self.board_errors),
                 "fault_history": [f.as_dict() for f in self.supervisor.history[-20:]]}

@@ -66,6 +66,8 @@ FAULT_CODES: dict[str, tuple[Reaction, str]] = {
     "divergence": (Reaction.PARK, "measured pose is {error_mm:.1f} mm / {error_deg:.2f} deg from the command (limit {limit_mm:.1f} mm / {limit_deg:.2f} deg)"),
     "host_timeout": (Reaction.FADE, "no command from the host for {seconds:.2f} s: fading to neutral"),
     "controller_nonfinite": (Reaction.STOP, "the controller produced a non-finite output"),
+    "board_io": (Reaction.STOP, "board {op} failed: {error} ({count} board errors so far); "
+                                "valves nulled where the board takes writes, else its watchdog"),
 }
 
 
@@ -359,11 +361,16 @@ class Supervisor:
         if worst is None:
             self._last_code = None
             return None
-        if worst.code != self._last_code:
-            self.history.append(worst)
-            del self.history[:-self.HISTORY_LEN]
-        self._last_code = worst.code
+        self.record(worst)
         return worst
+
+    def record(self, fault: Fault) -> None:
+        """Keep a fault in the history, once per episode (not every cycle it persists): the
+        checks' own, and those the loop raises (board errors, a non-finite controller)."""
+        if fault.code != self._last_code:
+            self.history.append(fault)
+            del self.history[:-self.HISTORY_LEN]
+        self._last_code = fault.code
 
 
 _minimum = np.minimum

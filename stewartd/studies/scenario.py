@@ -139,7 +139,8 @@ class PlantSpec(_Model):
 
 class FaultSpec(_Model):
     at_s: NonNegative
-    kind: Literal["lvdt_break", "lvdt_stuck", "valve_stuck", "supply_loss", "noise_burst"]
+    kind: Literal["lvdt_break", "lvdt_stuck", "valve_stuck", "supply_loss", "noise_burst",
+                  "board_read_error", "board_timeout"]
     leg: Annotated[int, Field(ge=1, le=6, strict=True)] | None = None
     offset_v: Real = 0.0
     duration_s: NonNegative = 0.0
@@ -151,6 +152,8 @@ class FaultSpec(_Model):
             raise ValueError(f"leg: fault {self.kind} needs the leg (1-6)")
         if self.kind == "noise_burst" and not (self.duration_s > 0 and self.rms_v > 0):
             raise ValueError("duration_s: a noise_burst needs duration_s > 0 and rms_v > 0")
+        if self.kind in ("board_read_error", "board_timeout") and not self.duration_s > 0:
+            raise ValueError(f"duration_s: fault {self.kind} needs duration_s > 0")
         return self
 
 

@@ -356,3 +356,29 @@ def test_a_move_whose_client_left_before_the_answer_does_not_start(tmp_path):
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
     assert '"command_abandoned"' in err
+
+
+def test_a_failing_board_latches_board_io_and_the_daemon_answers_through_it(tmp_path):
+    """The board's reads fail from 2 s for 20 s of simulated time: the daemon does not die, keeps
+    answering status (with the error counters), refuses reset while the board fails, and takes
+    it once the board answers again."""
+    sock = tmp_path / "s.sock"
+    proc = start(sock, "--clock", "lockstep", "--sil-fault", "board_read_error:2+20")
+    try:
+        st = wait_for(sock, lambda st: st["faults"] and st["faults"][0]["code"] == "board_io", 90)
+        assert st["state"] == "FAULT" and st["board_errors"]["read"] > 0
+        assert st["valve_v"] == [0.0] * 6
+        p = ctl(sock, "reset")
+        assert p.returncode == 1 and "the board still fails" in p.stderr, p.stderr
+        t_end = time.monotonic() + 90
+        while (p := ctl(sock, "reset")).returncode != 0:
+            assert "the board still fails" in p.stderr, p.stderr
+            assert time.monotonic() < t_end, "reset never taken after the board came back"
+            time.sleep(0.5)
+        st = wait_for(sock, lambda st: st["state"] == "STANDBY", 60)
+        assert st["board_errors"]["read"] >= 20_000 * 0.99  # a 1 kHz loop, 20 s of failed reads
+        assert proc.poll() is None
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(10)

@@ -189,3 +189,60 @@ def test_shutting_down_in_a_hold_fault_parks(motion_bed):
     np.testing.assert_allclose(loop.y_m, motion_bed.solver.inverse(loop.settled), atol=0.003)
     with pytest.raises(CommandRefused):
         loop.park_from_fault()
+
+
+def test_a_board_read_error_latches_board_io_and_reset_reopens_only_once_it_answers(motion_bed):
+    """ros2_control's read error return: the cycle ends without a sample, the fault board_io
+    stops the platform (valves at null), the loop keeps cycling, status counts the errors, and
+    reset is refused while the board still fails."""
+    loop, board = engaged(motion_bed)
+    t0 = loop.t_s
+    board.plant.schedule(PlantFault("board_read_error", at_s=t0 + 0.1, duration_s=0.3))
+    run(loop, board, 0.2)
+    assert loop.state is State.FAULT and loop.fault.code == "board_io", loop.fault
+    assert "read failed" in loop.fault.message and "simulated link fault" in loop.fault.message
+    assert np.all(loop.volts == 0.0)
+    with pytest.raises(CommandRefused, match="the board still fails"):
+        loop.reset()
+    run(loop, board, 0.3)  # past the fault's end: the board answers again
+    st = loop.status()
+    # one error a cycle for 0.3 s (the tolerance: the cycles either side of the window's edges)
+    assert st["board_errors"]["read"] == pytest.approx(300, abs=2)
+    assert st["board_errors"]["timeouts"] == 0 and st["board_errors"]["write"] == 0
+    assert [f["code"] for f in st["fault_history"]] == ["board_io"]  # one episode, once
+    loop.reset()
+    run(loop, board, 0.2)
+    assert loop.state is State.STANDBY, loop.fault
+
+
+def test_a_board_timeout_is_counted_as_one(motion_bed):
+    loop, board = engaged(motion_bed)
+    board.plant.schedule(PlantFault("board_timeout", at_s=loop.t_s + 0.01, duration_s=0.05))
+    run(loop, board, 0.1)
+    assert loop.fault.code == "board_io" and "no sample within 0.50 ms" in loop.fault.message
+    assert loop.board_errors["timeouts"] == loop.board_errors["read"] > 0
+
+
+def test_a_board_write_error_latches_board_io_and_the_loop_goes_on(motion_bed):
+    """A write failure is a driver's (a serial or CAN board): no SIL fault makes one, so a SIL
+    board that fails its writes on demand stands in for it here."""
+    from hal.base import BoardIOError
+
+    class FailingWrites(SilBoard):
+        failing = False
+
+        def _write(self, valve_v, dump_open):
+            if self.failing:
+                raise BoardIOError("serial: command frame not acknowledged")
+            super()._write(valve_v, dump_open)
+
+    board = FailingWrites(motion_bed, seed=0, initial_pose=np.zeros(6))
+    board.configure()
+    board.activate()
+    loop = ControlLoop(motion_bed, board, make_controller("pd", motion_bed))
+    run(loop, board, 0.05)
+    board.failing = True
+    run(loop, board, 0.05)
+    assert loop.state is State.FAULT and loop.fault.code == "board_io"
+    assert "write failed: serial: command frame not acknowledged" in loop.fault.message
+    assert loop.board_errors["write"] == 50 and loop.board_errors["read"] == 0

@@ -13,7 +13,7 @@ import pytest
 
 from stewartd.control.trajectory import TrajectoryRefused
 from stewartd.runtime.sim import run_scenario
-from stewartd.studies.scenario import load_scenario, parse_scenario
+from stewartd.studies.scenario import ScenarioError, load_scenario, parse_scenario
 from tests.conftest import REPO_ROOT
 
 
@@ -153,3 +153,26 @@ def test_step_scenario_reaches_the_step_and_parks(motion_bed):
     assert rec.pose_true[k, 2] == pytest.approx(0.03, abs=0.003)  # a P-like loop: small lag
     assert abs(rec.pose_true[-1, 2]) < 0.003  # parked by the ramp-out
     assert "roll" in res.summary and "heave" not in res.summary  # only sines get frequency metrics
+
+
+def test_stewartctl_sim_reports_a_board_error_from_the_scenario(tmp_path):
+    """The SIL board's link faults in a scenario's [[faults]]: the run reports board_io."""
+    sc = tmp_path / "link.toml"
+    sc.write_text('duration_s = 7.0\nrig = "motion-bed"\n[profile.roll]\namplitudes_deg = [0.5]\n'
+                  'frequencies_hz = [0.2]\n[[faults]]\nat_s = 6.0\nkind = "board_timeout"\n'
+                  'duration_s = 0.1\n')
+    out = tmp_path / "run.json"
+    p = run_ctl("sim", "--config", "config/motion-bed.toml", "--controller", "pd", "--scenario",
+                str(sc), "--json", str(out))
+    s = json.loads(out.read_text())
+    assert s["faults"][0]["code"] == "board_io", (p.stdout, p.stderr)
+    assert "no sample within" in s["faults"][0]["message"]
+    assert s["plant_faults"][0]["kind"] == "board_timeout"
+    assert s["final_state"] == "FAULT"
+
+
+def test_a_board_fault_needs_its_duration():
+    with pytest.raises(ScenarioError, match="duration_s"):
+        parse_scenario({"duration_s": 6.0, "profile": {"roll": {"amplitudes_deg": [0.5],
+                                                                "frequencies_hz": [0.2]}},
+                        "faults": [{"at_s": 1.0, "kind": "board_read_error"}]}, "<test>", "x")
