@@ -319,3 +319,15 @@ def test_move_duration_is_refused_exactly_below_the_minimum(motion_bed, heave, r
             check_move_duration(motion_bed, np.zeros(6), b, factor * minimum)
     else:
         assert check_move_duration(motion_bed, np.zeros(6), b, factor * minimum) is None
+
+
+def test_the_readmes_table_of_faults_and_reactions_matches_the_code():
+    """Every fault code with its reaction, in FAULT_CODES order, and nothing else."""
+    import re
+
+    from stewartd.runtime.supervisor import FAULT_CODES
+    from tests.conftest import REPO_ROOT
+
+    text = (REPO_ROOT / "README.md").read_text()
+    rows = re.findall(r"^\| `([a-z_]+)` \| ([a-z]+) \| [^|]+ \|$", text, re.M)
+    assert rows == [(code, reaction.name.lower()) for code, (reaction, _) in FAULT_CODES.items()]
