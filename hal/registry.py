@@ -16,6 +16,10 @@ from hal.base import Board, HALError
 BACKENDS: dict[str, tuple[str, str]] = {
     "sil": ("hal.sil.board", "SilBoard"),
 }
+#: the install extra a backend's libraries come with
+EXTRAS: dict[str, tuple[str, str]] = {
+    "sil": ("sil", "numba"),
+}
 
 
 class BackendNotFound(HALError, LookupError):
@@ -38,6 +42,11 @@ def board_class(name: str) -> type[Board]:
         try:
             module = importlib.import_module(module_name)
         except ImportError as err:
+            extra = EXTRAS.get(name)
+            if extra is not None and getattr(err, "name", None) == extra[1]:
+                raise BackendUnavailable(
+                    f"HAL backend {name!r} needs {extra[1]}, which is not installed: "
+                    f"pip install 'stewartd[{extra[0]}]'") from err
             raise BackendUnavailable(f"HAL backend {name!r} cannot load: {err}") from err
         try:
             return getattr(module, class_name)

@@ -13,6 +13,26 @@ class StewartdError(Exception):
     """Base of every error that stewartd raises on purpose."""
 
 
+class MissingExtra(StewartdError, ImportError):
+    """Raised when a feature needs an optional extra that is not installed; says which."""
+
+    def __init__(self, feature: str, extra: str, library: str):
+        super().__init__(f"{feature} needs {library}, which is not installed: "
+                         f"pip install 'stewartd[{extra}]'", name=library)
+
+
+def require_matplotlib(feature: str):
+    """matplotlib's Figure and Agg canvas, or :class:`MissingExtra` naming the ``plots`` extra."""
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError as err:
+        if getattr(err, "name", "") and not err.name.startswith("matplotlib"):
+            raise
+        raise MissingExtra(feature, "plots", "matplotlib") from err
+    return Figure, FigureCanvasAgg
+
+
 class ConfigError(StewartdError, ValueError):
     """Raised when a rig configuration file cannot be read or fails validation.
 

@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from stewartd.errors import ConfigError
+from stewartd.errors import ConfigError, StewartdError
 
 DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
 
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                      reason=assembly.transfer)
         log.info("board_opened", backend=args.backend, lock=f"{args.socket}.lock")
         daemon = Daemon(assembly, server, clock=args.clock, config_text=config_text)
-    except (OSError, ValueError, ConfigError) as err:
+    except (OSError, ValueError, StewartdError) as err:
         if planner is not None:
             planner.close()
         if server is not None:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stewartd.errors import require_matplotlib
 from stewartd.interfaces.recording import (
     TelemetryValueError,
     _as_recording,
@@ -46,8 +47,7 @@ def plot_recording(recording_or_path, png_path, title: str | None = None) -> Pat
         If the recording has no cycles or none of ``y_d``, ``y_m``, ``valve_v``,
         ``pressures_pa``.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    Figure, FigureCanvasAgg = require_matplotlib("plotting a recording")
 
     rec = _as_recording(recording_or_path)
     arrays = rec.arrays

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stewartd.errors import require_matplotlib
+
 __all__ = [
     "SineFit",
     "analysis_window",
@@ -416,8 +418,7 @@ def plot_tracking(path, t_s, commands: Mapping[str, np.ndarray],
     matplotlib's Agg canvas directly (imported here, not at module import), so it works headless
     and leaves the caller's pyplot backend alone. Returns ``Path(path)``.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    Figure, FigureCanvasAgg = require_matplotlib("plotting a run")
 
     t = np.asarray(t_s, dtype=float)
     names = list(commands)
