@@ -76,6 +76,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from stewartd.errors import StewartdError
+from stewartd.interfaces.endpoint import Deferred, Endpoint, Peer, PollStats, new_client_id
 from stewartd.interfaces.framing import (
     BadFrame,
     FrameDecoder,
@@ -127,35 +128,6 @@ _SUN_PATH_MAX = 107  # sizeof(sockaddr_un.sun_path) - 1 on Linux
 _LANE_LIMITS = Limits(max_frame_bytes=512)
 
 
-@dataclass(frozen=True)
-class Peer:
-    """Who is at the other end of a connection, from the kernel at accept."""
-
-    client_id: int
-    pid: int
-    uid: int
-    gid: int
-    groups: frozenset[int] = frozenset()
-
-
-@dataclass
-class PollStats:
-    """What one :meth:`CommandServer.poll` did."""
-
-    accepted: int = 0  #: connections accepted into a regular slot
-    rejected: int = 0  #: connections refused (over the limits, and not a stop or an estop)
-    laned: int = 0  #: connections over the limits taken into the safety lane
-    requests: int = 0  #: frames dispatched (replied to, well-formed or not)
-    errors: int = 0  #: error replies queued (refusals included)
-    dropped: int = 0  #: connections the server closed (bad frame, output overflow, timeouts)
-    disconnected: int = 0  #: connections the peer closed (or reset)
-    timeouts: int = 0  #: connections closed for idling or for a frame that did not arrive whole
-    internal_errors: int = 0  #: exceptions caught at the request boundary
-    bytes_in: int = 0
-    bytes_out: int = 0
-    elapsed_s: float = 0.0
-
-
 @dataclass(eq=False)
 class _Client:
     sock: socket.socket
@@ -176,13 +148,13 @@ class _Client:
     why: str = ""  # a lane client: why it is over the limits
 
 
-def _peer_credentials(sock: socket.socket, client_id: int) -> Peer:
+def _peer_credentials(sock: socket.socket, client_id: int, endpoint: str) -> Peer:
     try:
         # struct ucred: pid_t pid; uid_t uid; gid_t gid (uid_t and gid_t are unsigned)
         pid, uid, gid = struct.unpack(
             "=iII", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i")))
     except (AttributeError, OSError):  # not Linux: nobody is known, so nobody is permitted
-        return Peer(client_id, pid=-1, uid=-1, gid=-1)
+        return Peer(client_id, pid=-1, uid=-1, gid=-1, endpoint=endpoint)
     groups: frozenset[int] = frozenset()
     if _SO_PEERGROUPS is not None:
         for buflen in (4 * 256, 4 * 65536):
@@ -194,7 +166,7 @@ def _peer_credentials(sock: socket.socket, client_id: int) -> Peer:
                 break
             groups = frozenset(struct.unpack(f"={len(raw) // 4}I", raw[: len(raw) // 4 * 4]))
             break
-    return Peer(client_id, pid=pid, uid=uid, gid=gid, groups=groups)
+    return Peer(client_id, pid=pid, uid=uid, gid=gid, groups=groups, endpoint=endpoint)
 
 
 def _peer_gone(sock: socket.socket) -> bool:
@@ -223,22 +195,7 @@ def _listening(path: str) -> bool:
     return True
 
 
-class Deferred:
-    """What a handler returns when its answer comes later (a motion being planned off the
-    loop's thread): the server sends nothing now and fills in who asked; the daemon answers
-    with :meth:`CommandServer.complete` or :meth:`CommandServer.fail`. The client just waits
-    for its reply, as for any other request."""
-
-    __slots__ = ("key", "client_id", "request_id", "cmd")
-
-    def __init__(self, key=None):
-        self.key = key
-        self.client_id: int | None = None
-        self.request_id: int | None = None
-        self.cmd: str | None = None
-
-
-class CommandServer:
+class CommandServer(Endpoint):
     """The daemon's command socket, served one bounded, non-blocking :meth:`poll` at a time.
 
     ``handler(cmd, args, peer) -> dict`` runs a validated request and returns its result (a map;
@@ -250,6 +207,8 @@ class CommandServer:
     the permission rule; ``allow_own_uid`` and ``allow_root`` exist so that tests can take the
     daemon's own uid and root out of that rule.
     """
+
+    kind = "unix"
 
     def __init__(self, path: str | os.PathLike,
                  handler: Callable[[str, Command, Peer], Mapping | None], *,
@@ -265,6 +224,7 @@ class CommandServer:
                  on_internal_error: Callable[[str, BaseException, Peer | None], None] | None = None,
                  on_disconnect: Callable[[int], None] | None = None):
         self.path = os.fspath(path)
+        self.name = f"unix:{self.path}"
         for name, value in (("max_frame_bytes", max_frame_bytes),
                             ("max_frame_bytes_readonly", max_frame_bytes_readonly),
                             ("max_clients", max_clients),
@@ -311,7 +271,6 @@ class CommandServer:
         self._limits_readonly = Limits(max_frame_bytes=self.max_frame_bytes_readonly)
         self._own_uid = os.getuid()
         self._clients: dict[int, _Client] = {}
-        self._next_client_id = 1
         self._rotation = 0
         self._carry = PollStats()  # what push() did between polls, reported by the next poll
         self._next_expiry = 0.0
@@ -543,9 +502,8 @@ class CommandServer:
             except OSError:  # ECONNABORTED, EMFILE...: nothing to do for it this poll
                 break
             sock.setblocking(False)
-            client_id = self._next_client_id
-            self._next_client_id += 1
-            peer = _peer_credentials(sock, client_id)
+            client_id = new_client_id()
+            peer = _peer_credentials(sock, client_id, self.name)
             why = self._admission(peer)
             if why is None:
                 limits = self._limits if self.is_permitted(peer) else self._limits_readonly
@@ -713,6 +671,7 @@ class CommandServer:
             result = self._handler(cmd, args, peer)
             if isinstance(result, Deferred):  # answered later by complete() or fail()
                 result.client_id, result.request_id, result.cmd = peer.client_id, request_id, cmd
+                result.endpoint = self.name
                 client.deferred += 1
                 return b""
             if isinstance(result, Encoded):

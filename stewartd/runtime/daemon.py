@@ -30,15 +30,17 @@ import os
 import signal
 import socket
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import structlog
 
+from stewartd.interfaces.endpoint import Deferred, Endpoint
 from stewartd.interfaces.messages import CommandRefused, Encoded
 from stewartd.interfaces.recording import FIELDS, TelemetryValueError, make_header
 from stewartd.interfaces.tap import TelemetryTap, stream_rows
-from stewartd.interfaces.unix_socket import CommandServer, Deferred
+from stewartd.interfaces.unix_socket import CommandServer
 from stewartd.runtime import shm
 from stewartd.runtime.assembly import Assembly
 from stewartd.runtime.loop import STATE_CODES, State
@@ -200,6 +202,7 @@ def _pose_si(pose) -> np.ndarray:
 class Subscription:
     decimation: int
     end_cycle: int | None  # the first cycle no longer sent (None: until the client leaves)
+    endpoint: Endpoint | None = None  # the endpoint it came through
 
 
 def open_server(rig, socket_path: str) -> CommandServer:
@@ -238,8 +241,8 @@ class _Upload:
 
 
 class Daemon:
-    def __init__(self, assembly: Assembly, socket_path: str | CommandServer, clock: str = "realtime",
-                 config_text: str = ""):
+    def __init__(self, assembly: Assembly, endpoints: str | Endpoint | list[Endpoint],
+                 clock: str = "realtime", config_text: str = ""):
         if clock == "lockstep" and not assembly.lockstep:
             raise ValueError(f"the lockstep clock drives a simulated board only; "
                              f"{assembly.board.name!r} runs on its own clock")
@@ -251,10 +254,28 @@ class Daemon:
         self.period_s = 1.0 / rig.loop.rate_hz
         self.stats = LoopStats(Histogram(), Histogram())
         d = rig.daemon
-        self.server = (socket_path if isinstance(socket_path, CommandServer)
-                       else open_server(rig, socket_path))
-        self.server.set_handler(self.handle, on_internal_error=self._internal_error,
-                                on_disconnect=self._disconnected)
+        if isinstance(endpoints, str):
+            endpoints = [open_server(rig, endpoints)]
+        elif isinstance(endpoints, Endpoint):
+            endpoints = [endpoints]
+        #: what the daemon serves in the slack, each polled with what is left of the budget
+        self.endpoints: list[Endpoint] = list(endpoints)
+        self._endpoints = {ep.name: ep for ep in self.endpoints}
+        if len(self._endpoints) != len(self.endpoints):
+            raise ValueError(f"endpoint names must differ: {[ep.name for ep in self.endpoints]}")
+        #: the unix socket (the first endpoint), which the start-up answers 'starting' on
+        self.server = self.endpoints[0]
+        for ep in self.endpoints:
+            ep.set_handler(self.dispatch, on_internal_error=self._internal_error,
+                           on_disconnect=self._disconnected)
+        self.handlers = {"status": self._on_status, "faults": self._on_faults,
+                          "stats": self._on_stats, "subscribe": self._subscribe,
+                          "upload": self._upload, "setpoint": self._on_setpoint,
+                          "engage": self._on_engage, "park": self._on_park,
+                          "stop": self._on_stop, "estop": self._on_estop,
+                          "reset": self._on_reset, "move": self._on_move,
+                          "run": self._start_run}
+        self._first = 0  # the endpoint polled first this cycle (turns, so none starves)
         self.max_upload_bytes = d.max_upload_bytes
         self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
         self._status_cache: tuple | None = None  # (cycle, encoded status) of the last status
@@ -339,59 +360,73 @@ class Daemon:
 
     # -- commands from the socket ------------------------------------------------------------
 
-    def handle(self, cmd: str, args, peer) -> dict:
-        loop = self.loop
+    def dispatch(self, cmd: str, args, peer) -> Mapping | Deferred:
+        """The one dispatcher: every endpoint hands its validated command models here, so a
+        command means the same whichever way it arrives. Refusals of the loop and of the
+        supervisor become error replies; nothing moves for a refused command."""
+        handler = self.handlers.get(cmd)
+        if handler is None:
+            raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
         try:
-            if cmd == "status":
-                # one snapshot a cycle, encoded once: a flood of status costs the envelope
-                key = (self.stats.cycles, id(self.stats))
-                if self._status_cache is None or self._status_cache[0] != key:
-                    self._status_cache = (key, Encoded(self._status()))
-                return self._status_cache[1]
-            if cmd == "faults":
-                return {"faults": [f.as_dict() for f in loop.supervisor.history],
-                        "latched": loop.fault.as_dict() if loop.fault else None}
-            if cmd == "stats":
-                out = self.stats.as_dict()
-                if args.reset:
-                    old = self.stats  # the overrun streak is the supervisor's input: it stays
-                    self.stats = LoopStats(Histogram(), Histogram(), streak=old.streak)
-                    log.info("stats_reset", uid=peer.uid)
-                return out
-            if cmd == "subscribe":
-                return self._subscribe(args, peer)
-            if cmd == "upload":
-                return self._upload(args, peer)
-            if cmd == "setpoint":
-                loop.setpoint(_pose_si(args.pose))
-                return {"state": loop.state.value}  # streamed: no log event per setpoint
-            ticket = None
-            if cmd == "engage":
-                ticket = loop.engage()
-            elif cmd == "park":
-                ticket = loop.park()
-            elif cmd == "stop":
-                loop.stop()
-            elif cmd == "estop":
-                loop.estop()
-            elif cmd == "reset":
-                loop.reset()
-            elif cmd == "move":
-                ticket = loop.move(_pose_si(args.pose), args.duration_s)
-            elif cmd == "run":
-                return self._start_run(args, peer)
-            else:
-                raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
+            return handler(args, peer)
         except LoopRefused as err:
             raise CommandRefused("refused", str(err)) from None
         except CommandRejected as err:
             raise CommandRefused("rejected", str(err)) from None
         except ValueError as err:  # trajectory refusals and the like: nothing moved
             raise CommandRefused("rejected", str(err)) from None
-        log.info("command_accepted", cmd=cmd, uid=peer.uid, state=loop.state.value)
+
+    def _accepted(self, cmd: str, peer, ticket: int | None = None) -> Mapping | Deferred:
+        log.info("command_accepted", cmd=cmd, uid=peer.uid, endpoint=peer.endpoint,
+                 state=self.loop.state.value)
         if ticket is not None:  # being planned off the loop's thread: the reply comes with the plan
             return self._defer(ticket, cmd)
-        return {"state": loop.state.value}
+        return {"state": self.loop.state.value}
+
+    def _on_status(self, args, peer):
+        # one snapshot a cycle, encoded once: a flood of status costs the envelope
+        key = (self.stats.cycles, id(self.stats))
+        if self._status_cache is None or self._status_cache[0] != key:
+            self._status_cache = (key, Encoded(self._status()))
+        return self._status_cache[1]
+
+    def _on_faults(self, args, peer):
+        loop = self.loop
+        return {"faults": [f.as_dict() for f in loop.supervisor.history],
+                "latched": loop.fault.as_dict() if loop.fault else None}
+
+    def _on_stats(self, args, peer):
+        out = self.stats.as_dict()
+        if args.reset:
+            old = self.stats  # the overrun streak is the supervisor's input: it stays
+            self.stats = LoopStats(Histogram(), Histogram(), streak=old.streak)
+            log.info("stats_reset", uid=peer.uid)
+        return out
+
+    def _on_setpoint(self, args, peer):
+        self.loop.setpoint(_pose_si(args.pose))
+        return {"state": self.loop.state.value}  # streamed: no log event per setpoint
+
+    def _on_engage(self, args, peer):
+        return self._accepted("engage", peer, self.loop.engage())
+
+    def _on_park(self, args, peer):
+        return self._accepted("park", peer, self.loop.park())
+
+    def _on_stop(self, args, peer):
+        self.loop.stop()
+        return self._accepted("stop", peer)
+
+    def _on_estop(self, args, peer):
+        self.loop.estop()
+        return self._accepted("estop", peer)
+
+    def _on_reset(self, args, peer):
+        self.loop.reset()
+        return self._accepted("reset", peer)
+
+    def _on_move(self, args, peer):
+        return self._accepted("move", peer, self.loop.move(_pose_si(args.pose), args.duration_s))
 
     def _defer(self, ticket: int, cmd: str, run=None) -> Deferred:
         d = Deferred(ticket)
@@ -414,7 +449,7 @@ class Daemon:
             d, cmd, run = entry
             if ok and loop.trajectory is None:  # accepted, then cut short in the same cycle
                 ok, message = False, "cancelled before it started (stop, fault or reset)"
-            if ok and cmd in ("move", "run") and not self.server.is_connected(d.client_id):
+            if ok and cmd in ("move", "run") and not self._endpoints[d.endpoint].is_connected(d.client_id):
                 # whoever asked left before the answer (Ctrl-C, a timeout): do not start
                 # moving for nobody; engage and park go on, they only bring it to rest
                 loop.stop()  # (nothing pending now: it adds no answer of its own)
@@ -422,16 +457,16 @@ class Daemon:
                 continue
             if not ok:
                 log.info("command_refused", cmd=cmd, reason=message)
-                self.server.fail(d, "cancelled" if message.startswith("cancelled") else "rejected", message)
+                self._endpoints[d.endpoint].fail(d, "cancelled" if message.startswith("cancelled") else "rejected", message)
                 continue
             if run is not None:
                 if info:
                     run.update(info)
                 self._begin_run(run)
-                self.server.complete(d, {"state": self.loop.state.value, "samples": samples,
-                                         "duration_s": duration_s})
+                self._endpoints[d.endpoint].complete(
+                    d, {"state": self.loop.state.value, "samples": samples, "duration_s": duration_s})
             else:
-                self.server.complete(d, {"state": self.loop.state.value})
+                self._endpoints[d.endpoint].complete(d, {"state": self.loop.state.value})
         self.loop.plans_done.clear()
 
     def _subscribe(self, args, peer) -> dict:
@@ -446,8 +481,9 @@ class Daemon:
             self.tap.i = 0  # the first block holds only cycles from now on
         now = self.tap.blocks * self.tap.block_cycles + self.tap.i  # cycles the tap has stored
         end = None if args.duration_s is None else now + int(math.ceil(args.duration_s / self.period_s))
-        self.subscriptions[peer.client_id] = Subscription(args.decimation, end)
-        self.server.mark_busy(peer.client_id, True)
+        endpoint = self._endpoints[peer.endpoint]
+        self.subscriptions[peer.client_id] = Subscription(args.decimation, end, endpoint)
+        endpoint.mark_busy(peer.client_id, True)
         meta = {"rig": self.rig.rig.name, "rate_hz": self.rig.loop.rate_hz,
                 "decimation": args.decimation, "clock": self.clock,
                 "state_codes": {s.value: c for s, c in STATE_CODES.items()},
@@ -462,14 +498,14 @@ class Daemon:
         frames: dict[int, dict | None] = {}
         for cid, sub in list(self.subscriptions.items()):
             if sub.end_cycle is not None and first >= sub.end_cycle:
-                self.server.push(cid, {"telemetry_end": {"reason": "duration"}})
-                self.server.mark_busy(cid, False)
+                sub.endpoint.push(cid, {"telemetry_end": {"reason": "duration"}})
+                sub.endpoint.mark_busy(cid, False)
                 del self.subscriptions[cid]
                 continue
             if sub.decimation not in frames:
                 frames[sub.decimation] = self.tap.frame(sub.decimation)
             frame = frames[sub.decimation]
-            if frame is not None and not self.server.push(cid, {"telemetry": frame}):
+            if frame is not None and not sub.endpoint.push(cid, {"telemetry": frame}):
                 del self.subscriptions[cid]  # gone (or dropped for not reading)
 
     def _start_run(self, args, peer) -> dict | Deferred:
@@ -555,6 +591,20 @@ class Daemon:
             if self._run is r:
                 self._run = None
 
+    def _serve(self, budget_s: float) -> float:
+        """Poll every endpoint within one budget, the first in turn (none starves); each gets
+        what the ones before it left, and at least one step of its work. Returns the time used."""
+        eps = self.endpoints
+        if len(eps) == 1:
+            return eps[0].poll(budget_s).elapsed_s
+        t0 = time.perf_counter()
+        n = len(eps)
+        self._first = (self._first + 1) % n
+        for i in range(n):
+            left = budget_s - (time.perf_counter() - t0)
+            eps[(self._first + i) % n].poll(max(left, 0.0))
+        return time.perf_counter() - t0
+
     def request_stop(self, *_):
         self._stop = True
 
@@ -592,7 +642,7 @@ class Daemon:
             log.warning("fault", code=f.code, reaction=f.reaction.name.lower(), message=f.message,
                         t_s=round(f.time_s, 3), state=loop.state.value)
         if self.stats.cycles % self._summary_every == 0:
-            log.info("summary", state=loop.state.value, clients=len(self.server.peers),
+            log.info("summary", state=loop.state.value, clients=sum(len(ep.peers) for ep in self.endpoints),
                      subscriptions=len(self.subscriptions), **self.stats.as_dict())
         if not self._ready_sent and self.loop.state is State.STANDBY:
             self._ready_sent = True
@@ -652,7 +702,7 @@ class Daemon:
                 self._last_compute_s, self._last_lateness_s = compute, lateness
                 if self.clock == "lockstep":
                     self.assembly.advance()
-                    self.server.poll(0.0002)
+                    self._serve(0.0002)
                     self._after_cycle()
                     if len(self.releaser):
                         self.releaser.step(shm.DEFAULT_STEP_BYTES)
@@ -662,7 +712,7 @@ class Daemon:
                 now = time.monotonic_ns()
                 slack = (next_ns - now) / 1e9
                 if slack > 0.0002:  # the socket gets a share of the slack, never all of it
-                    st.serve.add(self.server.poll(min(_SERVE_SHARE * slack, _SERVE_BUDGET_S)).elapsed_s)
+                    st.serve.add(self._serve(min(_SERVE_SHARE * slack, _SERVE_BUDGET_S)))
                 if self.assembly.lockstep:
                     self.assembly.advance()  # the simulated rig runs in real time too
                 self._after_cycle()
@@ -700,7 +750,8 @@ class Daemon:
                         os.unlink(up.path)
                     except OSError:
                         pass
-            self.server.close()
+            for ep in self.endpoints:
+                ep.close()
             board.close()
             log.info("loop_stopped", state=self.loop.state.value, **self.stats.as_dict())
         return 0

@@ -35,9 +35,10 @@ from stewartd.interfaces.client import (
     DaemonTimeout,
     call,
 )
+from stewartd.interfaces.endpoint import Peer
 from stewartd.interfaces.framing import BadFrame, FrameDecoder, FrameTooLarge, encode_frame
 from stewartd.interfaces.messages import COMMANDS, CommandRefused, RequestError, parse_request
-from stewartd.interfaces.unix_socket import CommandServer, Peer, ServerSetupError, SocketInUse
+from stewartd.interfaces.unix_socket import CommandServer, ServerSetupError, SocketInUse
 
 MOVES = {"engage", "park", "move", "run", "reset", "setpoint", "upload"}
 POSE = [0.01, -0.02, 0.05, 1.0, -2.0, 3.0]
@@ -779,7 +780,7 @@ def test_connect_permission_error_is_daemon_permission_denied(path, monkeypatch)
 def test_a_half_closed_client_gets_its_deferred_answer(path):
     """Fuzzing finding: a client that sent a planned command and shut down its sending side got
     EOF instead of the answer (the connection was closed before the plan came back)."""
-    from stewartd.interfaces.unix_socket import Deferred
+    from stewartd.interfaces.endpoint import Deferred
 
     pending = []
 
