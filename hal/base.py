@@ -78,7 +78,7 @@ class Board(ABC):
     def __init__(self, rig: RigConfig):
         self.rig = rig
         self.state = BoardState.UNCONFIGURED
-        self.channels = 6 + rig.io.pressure_channels
+        self.channels = rig.channel_layout.count
         self._da_lo, self._da_hi = rig.io.da_range_v
         self._null = np.zeros(6)
         self.writes = 0

@@ -128,9 +128,14 @@ class HydraulicPlant:
 
     def __init__(self, rig: RigConfig, seed: int = 0, overrides: PlantOverrides | None = None,
                  initial_pose=None, faults=()):
-        if rig.io.pressure_channels != 14:
-            raise PlantError(f"the SIL plant models 14 pressure channels (12 chambers, supply, "
-                             f"return); io.pressure_channels is {rig.io.pressure_channels}")
+        # the plant senses all 20 of the paper's board (6 LVDTs, 12 chambers, supply, return)
+        # and its board carries the rig's layout of them (an aux channel reads 0 V)
+        from stewartd.rig.layout import STANDARD
+
+        layout = rig.channel_layout
+        self._select = (None if layout.names == STANDARD else
+                        np.array([STANDARD.index(n) if n in STANDARD else 20 for n in layout.names]))
+        self._sensed = np.zeros(21)
         self.rig = rig
         self.overrides = overrides or PlantOverrides()
         self._rng = np.random.default_rng(seed)
@@ -417,7 +422,8 @@ class HydraulicPlant:
         self._normal_i = 0
 
     def read(self) -> np.ndarray:
-        """AD channel voltages (20,): six LVDTs, then A1, B1, ..., A6, B6, supply, return."""
+        """AD channel voltages in the rig's layout (``io.ad_channels``; the paper's board: six
+        LVDTs, then A1, B1, ..., A6, B6, supply, return)."""
         if self._normal_i >= len(self._normal):
             self._refill_noise()  # normally done by step(), outside the reader's cycle
         normal = self._normal[self._normal_i]
@@ -426,6 +432,9 @@ class HydraulicPlant:
         out = np.empty(20)
         K.sense(self._state, self._par, self._B, self._P, self._io, normal, burst,
                 self._lvdt_break, self._lvdt_frozen, out)
+        if self._select is not None:
+            self._sensed[:20] = out
+            out = self._sensed[self._select]
         if self._delay:
             self._delay.append(out)
             out = self._delay.pop(0)

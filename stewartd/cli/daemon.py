@@ -105,7 +105,12 @@ def main(argv: list[str] | None = None) -> int:
         if assembly.transfer:
             log.info("transfer_controller", law=rig.controller.name, transfer="pd",
                      reason=assembly.transfer)
-        log.info("board_opened", backend=args.backend, lock=f"{args.socket}.lock")
+        log.info("board_opened", backend=args.backend, lock=f"{args.socket}.lock",
+                 channels=rig.channel_layout.count)
+        if assembly.loop.supervisor.unavailable or rig.channel_layout.missing:
+            log.warning("checks_unavailable", checks=list(assembly.loop.supervisor.unavailable),
+                        missing_transducers=list(rig.channel_layout.missing),
+                        effect="those pressures read NaN; the checks that need them are skipped")
         daemon = Daemon(assembly, server, clock=args.clock, config_text=config_text)
     except (OSError, ValueError, StewartdError) as err:
         if planner is not None:

@@ -13,10 +13,17 @@ if TYPE_CHECKING:
 
 
 class ChannelMap:
-    """Channel layout: six LVDTs, then chambers A1, B1, ..., A6, B6, supply, return."""
+    """AD volts to leg lengths and the 14 pressures by the rig's channel layout
+    (``rig.channel_layout``); a pressure the rig does not measure is NaN."""
 
     def __init__(self, rig: RigConfig):
         io, legs = rig.io, rig.legs
+        layout = self.layout = rig.channel_layout
+        self._lvdt = slice(0, 6) if layout.lvdt_contiguous else layout.lvdt_index
+        first = int(layout.pressure_index[0])
+        self._pressures = slice(first, first + 14) if layout.pressures_contiguous else None
+        self._present = np.flatnonzero(layout.pressure_present)
+        self._present_ch = layout.pressure_index[self._present]
         vlo, vhi = io.lvdt_range_v
         self._m_per_v = legs.stroke_m / (vhi - vlo)
         self._m_at_0v = legs.min_length_m - vlo * self._m_per_v
@@ -26,12 +33,21 @@ class ChannelMap:
         self._pa_at_0v = plo - pvlo * self._pa_per_v
         self.lvdt_rails_v = (io.ad_range_v[0], io.ad_range_v[0] + (2**io.ad_bits - 1) * io.ad_step_v)
 
+    def lvdt_volts(self, volts: np.ndarray) -> np.ndarray:
+        """The six LVDT channels of a sample, leg 1 first."""
+        return volts[self._lvdt]
+
     def leg_lengths_m(self, volts: np.ndarray) -> np.ndarray:
-        return self._m_at_0v + self._m_per_v * volts[:6]
+        return self._m_at_0v + self._m_per_v * volts[self._lvdt]
 
     def pressures_pa(self, volts: np.ndarray) -> np.ndarray:
-        """(14,) chambers A1, B1, ..., A6, B6, supply, return in Pa (gauge)."""
-        return self._pa_at_0v + self._pa_per_v * volts[6:20]
+        """(14,) chambers A1, B1, ..., A6, B6, supply, return in Pa (gauge); NaN where the
+        rig has no transducer."""
+        if self._pressures is not None:
+            return self._pa_at_0v + self._pa_per_v * volts[self._pressures]
+        out = np.full(14, np.nan)
+        out[self._present] = self._pa_at_0v + self._pa_per_v * volts[self._present_ch]
+        return out
 
     @property
     def lvdt_step_m(self) -> float:

@@ -36,6 +36,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from stewartd.errors import ConfigError
+from stewartd.rig.layout import PRESSURES as PRESSURE_NAMES
+from stewartd.rig.layout import STANDARD as STANDARD_CHANNELS
+from stewartd.rig.layout import layout_problems
 
 # ---------------------------------------------------------------------------------------------
 # Shared field types: strict numbers (TOML integers are accepted where a float is expected,
@@ -300,7 +303,11 @@ class IO(_Section):
     ad_range_v: Range
     da_range_v: Range
     lvdt_range_v: Range = Field(description="voltage at min_length_m and at max_length_m")
-    pressure_channels: PositiveInt
+    ad_channels: tuple[str, ...] = Field(
+        default=STANDARD_CHANNELS, description="what each AD channel carries, in order "
+        "(stewartd.rig.layout): lvdt1-6, a1-6, b1-6, supply, return, aux_<name>")
+    pressure_channels: PositiveInt | None = Field(
+        default=None, description="optional cross-check: the pressures among ad_channels")
     pressure_range_pa: Range
     pressure_range_v: Range
     watchdog_s: Positive = Field(
@@ -319,6 +326,11 @@ class IO(_Section):
             if lo < self.ad_range_v[0] or hi > self.ad_range_v[1]:
                 problems.append(f"{name}: [{lo:g}, {hi:g}] V does not fit in ad_range_v "
                                 f"[{self.ad_range_v[0]:g}, {self.ad_range_v[1]:g}] V")
+        problems += [f"ad_channels: {p}" for p in layout_problems(self.ad_channels)]
+        n_pressures = sum(1 for n in self.ad_channels if n in PRESSURE_NAMES)
+        if self.pressure_channels is not None and self.pressure_channels != n_pressures:
+            problems.append(f"pressure_channels: {self.pressure_channels}, but ad_channels has "
+                            f"{n_pressures} pressures")
         _raise_all(problems)
         return self
 
@@ -505,6 +517,13 @@ class RigConfig(_Section):
         from stewartd.rig.geometry import neutral_heights_m
 
         return float(neutral_heights_m(*self.joints_m, self.legs.neutral_length_m)[0])
+
+    @cached_property
+    def channel_layout(self):
+        """The rig's :class:`stewartd.rig.layout.ChannelLayout` (which AD channel is which)."""
+        from stewartd.rig.layout import ChannelLayout
+
+        return ChannelLayout(self.io.ad_channels)
 
     @cached_property
     def solver(self):

@@ -741,7 +741,8 @@ class ControlLoop:
     def status(self) -> dict:
         return {"state": self.state.value, "time_s": self.t_s, "pose": self.pose_meas.tolist(),
                 "pose_cmd": self.pose_cmd.tolist(), "leg_lengths_m": self.y_m.tolist(),
-                "pressures_pa": self.pressures_pa.tolist(), "valve_v": self.volts.tolist(),
+                # a pressure the rig does not measure is None (JSON has no NaN)
+                "pressures_pa": [p if p == p else None for p in self.pressures_pa.tolist()], "valve_v": self.volts.tolist(),
                 "dump_open": self.dump_open, "busy": self.busy, "streaming": self.streaming,
                 "faults": [self.fault.as_dict()] if self.fault else [],
                 "board_errors": dict(self.board_errors),

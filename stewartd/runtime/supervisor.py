@@ -176,6 +176,15 @@ class Supervisor:
     def __init__(self, rig: RigConfig, dt_s: float | None = None):
         self.rig = rig
         self.limits = Limits.from_rig(rig)
+        layout = rig.channel_layout
+        self._lvdt = slice(0, 6) if layout.lvdt_contiguous else layout.lvdt_index
+        present = layout.chambers_present
+        #: the chamber pressures the rig measures (indices into the 14), all twelve on the paper's
+        self._chambers = None if present.all() else [int(i) for i in np.flatnonzero(present)]
+        #: checks this rig's transducers cannot make (no supply transducer: no supply_low)
+        self.unavailable: tuple[str, ...] = tuple(
+            ([] if present.any() else ["chamber_pressure"])
+            + ([] if layout.index("supply") is not None else ["supply_low"]))
         self.dt_s = 1.0 / rig.loop.rate_hz if dt_s is None else dt_s
         self.lo_m = rig.legs.min_length_m
         self.hi_m = rig.legs.max_length_m
@@ -198,7 +207,7 @@ class Supervisor:
 
     def railed(self, volts: np.ndarray) -> np.ndarray:
         """Which LVDT channels (6,) sit at an AD rail (a broken wire, an unplugged sensor)."""
-        lv = volts[:6]
+        lv = volts[self._lvdt]
         return (lv <= self.rail_lo_v + self.rail_tol_v) | (lv >= self.rail_hi_v - self.rail_tol_v)
 
     def host_seen(self) -> None:
@@ -236,7 +245,7 @@ class Supervisor:
         least of ``y - lo``, and NaN is treated as numpy treats it (see the comments)."""
         lim = self.limits
         worst: Fault | None = None
-        lv = volts[:6]
+        lv = volts[self._lvdt]
         lvl = lv.tolist()
         # any channel at a rail <=> the lowest at the low rail or the highest at the high one.
         # Python's min and max skip NaN unless it comes first (then numpy's NaN-skipping
@@ -315,9 +324,9 @@ class Supervisor:
             worst = _worse(worst, make_fault("leg_speed", t_s, leg=i + 1, speed=float(speed[i]),
                                              limit=lim.max_leg_speed_m_s))
         pl = _floats(pressures_pa)
-        chamber_l = pl[:12]
-        if max(chamber_l) > lim.chamber_max_pa and not _has_nan(chamber_l):
-            chambers = pressures_pa[:12]
+        chamber_l = pl[:12] if self._chambers is None else [pl[i] for i in self._chambers]
+        if chamber_l and max(chamber_l) > lim.chamber_max_pa and not _has_nan(chamber_l):
+            chambers = np.where(np.isnan(pressures_pa[:12]), -np.inf, pressures_pa[:12])
             i = int(np.argmax(chambers))
             worst = _worse(worst, make_fault("chamber_pressure", t_s, chamber=f"{'AB'[i % 2]}{i // 2 + 1}",
                                              bar=float(chambers[i] / 1e5), limit_bar=lim.chamber_max_pa / 1e5))

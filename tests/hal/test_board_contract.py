@@ -189,7 +189,7 @@ class TestBoardContract:
             sample = inactive_board.read()
             assert isinstance(sample, ADSample)
             assert isinstance(sample.time_s, float)
-            assert sample.volts.shape == (6 + rig.io.pressure_channels,)
+            assert sample.volts.shape == (rig.channel_layout.count,)
             assert np.all(np.isfinite(sample.volts))
             assert np.all((sample.volts >= lo) & (sample.volts <= hi))
             if state == "active":
@@ -305,7 +305,7 @@ class TestBoardContract:
             # Exact: 0 V is a DA code.
             np.testing.assert_array_equal(board_factory.applied_valves(active_board), np.zeros(6))
         sample = active_board.read()
-        assert sample.volts.shape == (6 + rig.io.pressure_channels,)
+        assert sample.volts.shape == (rig.channel_layout.count,)
         with pytest.raises(BoardStateError):
             active_board.write(COMMAND_V)
         active_board.deactivate()  # deactivating an INACTIVE board is a no-op

@@ -50,7 +50,7 @@ def test_open_board_returns_a_configured_inactive_board(motion_bed):
         assert isinstance(board, SilBoard)
         assert board.state is BoardState.INACTIVE
         assert board.rig is motion_bed
-        assert board.read().volts.shape == (6 + motion_bed.io.pressure_channels,)
+        assert board.read().volts.shape == (motion_bed.channel_layout.count,)
     finally:
         board.close()
 

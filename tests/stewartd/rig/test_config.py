@@ -249,6 +249,15 @@ BAD_CASES = [
                  "daemon.idle_timeout_s", None, False, id="zero-idle-timeout"),
     pytest.param(lambda d: _set(d, "daemon.max_clients", 1),
                  "daemon.max_clients", None, False, id="one-client"),
+    pytest.param(lambda d: _set(d, "io.ad_channels", [*d["io"]["ad_channels"][:19], "lvdt7"]),
+                 "io.ad_channels", "channel 19: unknown name 'lvdt7'", False, id="unknown-channel"),
+    pytest.param(lambda d: _set(d, "io.ad_channels", [*d["io"]["ad_channels"], "a1"]),
+                 "io.ad_channels", "'a1' appears twice", False, id="channel-twice"),
+    pytest.param(lambda d: _set(d, "io.ad_channels", d["io"]["ad_channels"][:5]),
+                 "io.ad_channels", "no channel for lvdt6", False, id="lvdt-missing"),
+    pytest.param(lambda d: _set(d, "io.pressure_channels", 12),
+                 "io.pressure_channels", "ad_channels has 14 pressures", False,
+                 id="pressure-count-disagrees"),
 ]
 
 
