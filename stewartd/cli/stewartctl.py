@@ -335,20 +335,25 @@ def _run(args: argparse.Namespace) -> int:
     total = r["duration_s"]
     import time
 
-    while True:  # progress bar until the profile ends
-        st = _daemon(args, "status")
-        if st is None:
-            return 1
-        run = st.get("run")
-        if run is None:
-            break
-        if sys.stderr.isatty():
-            done = int(run["progress"] * 40)
-            sys.stderr.write(f"\r[{'#' * done}{'.' * (40 - done)}] {run['progress'] * total:5.1f}/{total:.1f} s")
-            sys.stderr.flush()
-        time.sleep(0.2)
-    if sys.stderr.isatty():
-        sys.stderr.write(f"\r[{'#' * 40}] {total:5.1f}/{total:.1f} s\n")
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    columns = (TextColumn("run"), BarColumn(), TextColumn("{task.completed:5.1f}/{task.total:.1f} s"),
+               TimeRemainingColumn())
+    # a progress bar on a terminal only: a script or a log gets the summary lines alone
+    with Progress(*columns, console=console, disable=not console.is_terminal) as bar:
+        task = bar.add_task("run", total=total)
+        while True:  # until the profile ends
+            st = _daemon(args, "status")
+            if st is None:
+                return 1
+            run = st.get("run")
+            if run is None:
+                break
+            bar.update(task, completed=run["progress"] * total)
+            time.sleep(0.2)
+        bar.update(task, completed=total)
     last = st.get("last_run") or {}
     if st["faults"]:
         f = st["faults"][0]
@@ -534,11 +539,53 @@ def format_watch(header: dict, row: dict) -> str:
         "legs     " + " ".join(f"{y:.4f}" for y in row["y_m"]) + " m",
         "speed    " + " ".join(f"{v:+.3f}" for v in row["y_dot_est"]) + " m/s",
         "valves   " + " ".join(f"{v:+.2f}" for v in row["valve_v"]) + " V",
-        f"supply   {pr[12] / 1e5:6.1f} bar   A/B " + " ".join(
-            f"{pr[2 * i] / 1e5:.0f}/{pr[2 * i + 1] / 1e5:.0f}" for i in range(6)) + " bar",
+        f"supply   {_bar(pr[12]):>6s} bar   A/B " + " ".join(
+            f"{_bar(pr[2 * i])}/{_bar(pr[2 * i + 1])}" for i in range(6)) + " bar",
         f"cycle    compute {row['compute_s'][0] * 1e6:5.0f} us  lateness {row['lateness_s'][0] * 1e6:5.0f} us",
     ]
     return "\n".join(lines)
+
+
+def watch_table(header: dict, row: dict):
+    """The live view of one telemetry sample as a rich table (a terminal's ``watch``)."""
+    import math
+
+    from rich.table import Table
+
+    meta = header["meta"]
+    states = {code: name for name, code in meta["state_codes"].items()}
+    bits = int(row["faults"][0])
+    faults = [code for i, code in enumerate(meta["fault_bits"]) if bits >> i & 1]
+    state = states.get(int(row["state"][0]), "?")
+    title = f"{meta['rig']}  t {row['t_s'][0]:.3f} s  state {state}"
+    table = Table(title=title + (f"  [bold red]FAULT {', '.join(faults)}[/]" if faults else ""),
+                  title_justify="left")
+    table.add_column("")
+    for axis in ("surge mm", "sway mm", "heave mm", "roll deg", "pitch deg", "yaw deg"):
+        table.add_column(axis, justify="right")
+    for name, p in (("command", row["pose_cmd"]), ("measured", row["pose_est"])):
+        table.add_row(name, *(f"{v * 1e3:+.1f}" for v in p[:3]),
+                      *(f"{math.degrees(v):+.2f}" for v in p[3:]))
+    legs = Table(show_header=True, title=None)
+    legs.add_column("")
+    for i in range(1, 7):
+        legs.add_column(f"leg {i}", justify="right")
+    pr = row["pressures_pa"]
+    legs.add_row("length m", *(f"{y:.4f}" for y in row["y_m"]))
+    legs.add_row("speed m/s", *(f"{v:+.3f}" for v in row["y_dot_est"]))
+    legs.add_row("valve V", *(f"{v:+.2f}" for v in row["valve_v"]))
+    legs.add_row("A/B bar", *(f"{_bar(pr[2 * i])}/{_bar(pr[2 * i + 1])}" for i in range(6)))
+    grid = Table.grid()
+    grid.add_row(table)
+    grid.add_row(legs)
+    grid.add_row(f"supply {_bar(pr[12])} bar   compute {row['compute_s'][0] * 1e6:.0f} us   "
+                 f"lateness {row['lateness_s'][0] * 1e6:.0f} us")
+    return grid
+
+
+def _bar(pa: float) -> str:
+    """Pa as whole bar; '-' for a pressure the rig does not measure (NaN)."""
+    return "-" if pa != pa else f"{pa / 1e5:.0f}"
 
 
 def _last_row(header: dict, frame: dict) -> dict:
@@ -560,18 +607,29 @@ def _watch(args: argparse.Namespace) -> int:
     if got is None:
         return 1
     conn, header = got
-    tty = sys.stdout.isatty()
+    from contextlib import nullcontext
+
+    from rich.console import Console
+    from rich.live import Live
+
+    console = Console()
+    # a terminal gets a live table (rich redraws it in place); a pipe gets plain text blocks
+    live = (Live(console=console, refresh_per_second=10, auto_refresh=False)
+            if console.is_terminal else nullcontext())
     shown = 0
     try:
-        with conn:
+        with conn, live:
             while args.count is None or shown < args.count:
                 msg = conn.next_push(_push_timeout(header))
                 if "telemetry_end" in msg:
                     break
                 if "telemetry" not in msg:
                     continue
-                view = format_watch(header, _last_row(header, msg["telemetry"]))
-                print(("\x1b[H\x1b[J" + view) if tty else view + "\n", flush=True)
+                row = _last_row(header, msg["telemetry"])
+                if live is not None and hasattr(live, "update"):
+                    live.update(watch_table(header, row), refresh=True)
+                else:
+                    print(format_watch(header, row) + "\n", flush=True)
                 shown += 1
     except KeyboardInterrupt:
         return 0
