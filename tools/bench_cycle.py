@@ -4,7 +4,7 @@
 Usage: python tools/bench_cycle.py [N] [--config FILE] [--controller NAME] [--scenario NAME]
                                    [--json [OUT]]
 
-The loop is the daemon's: ``stewartd.cli.daemon.build(rig, "sil")`` (board, controller with its
+The loop is the daemon's: ``stewartd.runtime.assembly.assemble(rig, "sil")`` (board, controller with its
 design, supervisor). It comes up to STANDBY, engages, and runs the built-in scenario (default
 ``paper-angular``) the way the daemon's ``run`` command does (``loop.run(profile,
 redesign=True)``: a robust law gets bounds for the profile), in lockstep: the SIL board is
