@@ -707,7 +707,7 @@ def check_trajectory(rig: RigConfig, traj: LegTrajectory, margin_m: float | None
 
     The loop does not follow the analytic rates between samples: it commands ``y_d[k]`` in
     cycle k and holds ``held_y`` (default ``y_d[0]``: a segment starts where the loop holds,
-    which :class:`~stewartd.runtime.loop.MoveProfile` and ``ControlLoop.run`` ensure) before the
+    which :class:`MoveProfile` and ``ControlLoop.run`` ensure) before the
     segment and ``y_d[-1]`` after it. So the commanded lengths are checked too, with the
     periods ``h`` from ``traj.t_s``:
 
@@ -976,3 +976,19 @@ class SumProfile(Profile):
             qd += b
             qdd += c
         return q, qd, qdd
+
+
+class MoveProfile(Profile):
+    """From pose a to pose b with a quintic smoothstep over ``duration_s`` (C2: starts and
+    ends at rest)."""
+
+    def __init__(self, a, b, duration_s: float):
+        self.a = np.asarray(a, dtype=float)
+        self.b = np.asarray(b, dtype=float)
+        self._duration_s = float(duration_s)
+
+    def _evaluate(self, t):
+        s, ds, dds = smoothstep(t / self._duration_s)
+        d = self.b - self.a
+        T = self._duration_s
+        return (self.a + np.outer(s, d), np.outer(ds / T, d), np.outer(dds / T**2, d))

@@ -16,7 +16,8 @@ import numpy as np
 from stewartd.control.controllers import controller_class
 from stewartd.control.design import Design, compute_design
 from stewartd.control.estimator import VelocityEstimator
-from stewartd.runtime.loop import ControlLoop, MoveProfile, settled_pose
+from stewartd.control.trajectory import MoveProfile
+from stewartd.runtime.loop import ControlLoop, settled_pose
 from stewartd.runtime.supervisor import Supervisor
 
 if TYPE_CHECKING:

@@ -31,7 +31,7 @@ import numpy as np
 from hal.base import BoardIOError, BoardStateError, BoardTimeout
 from stewartd.control.channels import ChannelMap
 from stewartd.control.estimator import VelocityEstimator
-from stewartd.control.trajectory import LegTrajectory, Profile, smoothstep
+from stewartd.control.trajectory import LegTrajectory, MoveProfile, Profile, smoothstep
 from stewartd.errors import StewartdError
 from stewartd.rig.kinematics import inverse
 from stewartd.runtime.planner import InlinePlanner, PlanRefused
@@ -77,22 +77,6 @@ class CommandRefused(StewartdError, RuntimeError):
     def __init__(self, state: State, reason: str):
         self.state = state
         super().__init__(f"refused in state {state.value}: {reason}")
-
-
-class MoveProfile(Profile):
-    """From pose a to pose b with a quintic smoothstep over ``duration_s`` (C2: starts and
-    ends at rest)."""
-
-    def __init__(self, a, b, duration_s: float):
-        self.a = np.asarray(a, dtype=float)
-        self.b = np.asarray(b, dtype=float)
-        self._duration_s = float(duration_s)
-
-    def _evaluate(self, t):
-        s, ds, dds = smoothstep(t / self._duration_s)
-        d = self.b - self.a
-        T = self._duration_s
-        return (self.a + np.outer(s, d), np.outer(ds / T, d), np.outer(dds / T**2, d))
 
 
 class LiveMove:

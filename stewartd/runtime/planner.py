@@ -29,7 +29,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stewartd.control.trajectory import LegTrajectory, Profile, check_trajectory, sample
+from stewartd.control.trajectory import (
+    LegTrajectory,
+    MoveProfile,
+    Profile,
+    check_trajectory,
+    sample,
+)
 from stewartd.errors import StewartdError
 from stewartd.runtime import shm
 
@@ -157,7 +163,6 @@ def plan_with_info(rig: RigConfig, profile) -> tuple[LegTrajectory, dict | None]
         start = profile.evaluate(np.array([0.0]))[0][0]
         if np.abs(start - np.asarray(recipe.start_pose)).max() > 1e-6:
             raise PlanRefused("the profile must start at the commanded pose (neutral)")
-    from stewartd.runtime.loop import MoveProfile  # (loop imports this module)
 
     if isinstance(profile, MoveProfile):
         # the continuous quintic, whatever its duration: a move of one period sampled at the

@@ -19,6 +19,7 @@ from stewartd.control.trajectory import (
     QUINTIC_PEAK_RATE,
     QUINTIC_SAFETY,
     CsvProfile,
+    MoveProfile,
     Profile,
     Ramped,
     SineProfile,
@@ -37,7 +38,6 @@ from stewartd.control.trajectory import (
 from stewartd.errors import StewartdError
 from stewartd.rig import kinematics as kin
 from stewartd.rig.workspace import AXES, check_poses, sample_reachable
-from stewartd.runtime.loop import MoveProfile
 from stewartd.studies.scenario import load_scenario
 
 EPS = np.finfo(float).eps

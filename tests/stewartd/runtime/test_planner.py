@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stewartd.runtime.loop import MoveProfile, State
+from stewartd.control.trajectory import MoveProfile
+from stewartd.runtime.loop import State
 from stewartd.runtime.planner import InlinePlanner, ProcessPlanner
 from tests.conftest import REPO_ROOT
 from tests.stewartd.runtime.test_loop import make_loop, run

@@ -11,13 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stewartd.control.trajectory import (
+    MoveProfile,
     check_trajectory,
     quintic_min_duration_s,
     quintic_move_limits,
     sample,
 )
 from stewartd.rig.config import parse_rig
-from stewartd.runtime.loop import MoveProfile
 from stewartd.runtime.supervisor import (
     CommandRejected,
     Reaction,
