@@ -272,6 +272,7 @@ class CommandServer(Endpoint):
         self._own_uid = os.getuid()
         self._clients: dict[int, _Client] = {}
         self._rotation = 0
+        self._turn = 0  # the phase whose first item may overrun the budget this poll
         self._carry = PollStats()  # what push() did between polls, reported by the next poll
         self._next_expiry = 0.0
         self._incidents = 0
@@ -397,9 +398,12 @@ class CommandServer(Endpoint):
         return not client.dead
 
     def poll(self, budget_s: float) -> PollStats:
-        """Accept, read, dispatch and write, never blocking, within ``budget_s`` (each phase
-        stops when the budget is used, after at least one accept, one read, one request and
-        one write, so that the socket always moves on; the overrun is at most one of each).
+        """Accept, read, dispatch and write, never blocking, within ``budget_s``: each phase
+        stops when the budget is used. So that the socket always moves on, one phase in turn
+        (read, dispatch, write; a poll after another) does its first item even past the budget,
+        and a stop or estop in the safety lane is always served: the overrun is at most one
+        read, one request or one write, and the lane's one stop (each phase's guarantee comes
+        every third poll at worst).
         Returns what it did. Nothing a client sends makes it raise (a failure inside is logged
         through ``on_internal_error``)."""
         if self._closed:
@@ -408,6 +412,7 @@ class CommandServer(Endpoint):
         start = clock()
         deadline = start + budget_s
         stats, self._carry = self._carry, PollStats()
+        turn = self._turn = (self._turn + 1) % 3  # the phase that may overrun: 0 read, 1 dispatch, 2 write
         try:
             events = self._selector.select(0)
             readable = []
@@ -422,14 +427,14 @@ class CommandServer(Endpoint):
             if len(readable) > 1:  # the read budget goes round the clients
                 k = self._rotation % len(readable)
                 readable = readable[k:] + readable[:k]
-            first = True
+            first = turn == 0
             for client in readable:
                 if not first and (stats.bytes_in >= _READ_BYTES_PER_POLL or clock() >= deadline):
                     break  # the rest stays readable for the next poll
                 if not client.dead:
                     self._read(client, stats, start)
                     first = False
-            self._dispatch(deadline, stats)
+            self._dispatch(deadline, stats, guaranteed=turn == 1)
             if start >= self._next_expiry:
                 self._next_expiry = start + _EXPIRY_EVERY_S
                 self._expire(start, stats)
@@ -439,7 +444,8 @@ class CommandServer(Endpoint):
                 clients = clients[k:] + clients[:k]
             sent_before = stats.bytes_out
             for i, client in enumerate(clients):
-                if i and (stats.bytes_out - sent_before >= _WRITE_BYTES_PER_POLL or clock() >= deadline):
+                if (i or turn != 2) and (stats.bytes_out - sent_before >= _WRITE_BYTES_PER_POLL
+                                         or clock() >= deadline):
                     # the rest waits for the next poll; only closing clients still get closed
                     for other in clients[i:]:
                         if other.closing and not other.outbuf and not other.dead:
@@ -548,7 +554,7 @@ class CommandServer(Endpoint):
             client.partial_since = now
         decoder.append(data)
 
-    def _dispatch(self, deadline: float, stats: PollStats) -> None:
+    def _dispatch(self, deadline: float, stats: PollStats, guaranteed: bool = True) -> None:
         clients = list(self._clients.values())
         if not clients:
             return
@@ -563,7 +569,7 @@ class CommandServer(Endpoint):
                 self._serve(client, stats)
         self._rotation = (self._rotation + 1) % len(clients)
         ready = [c for c in clients[self._rotation:] + clients[:self._rotation] if not c.lane]
-        regular = 0  # at least one request a poll, whatever accepting and reading took
+        regular = 0 if guaranteed else 1  # one request even past the budget, on its turn
         while ready:
             still_ready = []
             for client in ready:

@@ -198,6 +198,11 @@ def _pose_si(pose) -> np.ndarray:
     return np.array([*pose[:3], *(math.radians(a) for a in pose[3:])])
 
 
+#: a read-only reply (status, stats, faults) is rebuilt at most this often (cycles)
+SNAPSHOT_CYCLES = 10
+_READ_ONLY = frozenset(("status", "stats", "faults"))
+
+
 @dataclass
 class Subscription:
     decimation: int
@@ -278,7 +283,8 @@ class Daemon:
         self._first = 0  # the endpoint polled first this cycle (turns, so none starves)
         self.max_upload_bytes = d.max_upload_bytes
         self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
-        self._status_cache: tuple | None = None  # (cycle, encoded status) of the last status
+        self._snapshots: dict[str, tuple] = {}  # read-only replies: name -> (key, encoded)
+        self._commands = 0  # commands dispatched other than read-only ones
         #: releases large mappings (plans, run records) a bounded piece a cycle, in the slack
         self.releaser = getattr(loop.planner, "releaser", None) or shm.Releaser()
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
@@ -365,6 +371,8 @@ class Daemon:
         command means the same whichever way it arrives. Refusals of the loop and of the
         supervisor become error replies; nothing moves for a refused command."""
         handler = self.handlers.get(cmd)
+        if cmd not in _READ_ONLY:
+            self._commands += 1  # a command may change what status says: no stale snapshot
         if handler is None:
             raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
         try:
@@ -383,19 +391,32 @@ class Daemon:
             return self._defer(ticket, cmd)
         return {"state": self.loop.state.value}
 
+    def _snapshot(self, name: str, build) -> Encoded:
+        """The reply of a read-only command, built and encoded at most once every
+        SNAPSHOT_CYCLES cycles (and again after any other command, a state change or a new
+        fault): a flood of status, stats or faults costs the envelope, not the 100-250 us of
+        building one (measured under tools/fuzz_socket.py). A status is so at most 10 ms old;
+        its time_s says when it was taken."""
+        loop = self.loop
+        key = (self.stats.cycles // SNAPSHOT_CYCLES, id(self.stats), self._commands,
+               loop.state, loop.fault, len(loop.supervisor.history))
+        cached = self._snapshots.get(name)
+        if cached is None or cached[0] != key:
+            cached = self._snapshots[name] = (key, Encoded(build()))
+        return cached[1]
+
     def _on_status(self, args, peer):
-        # one snapshot a cycle, encoded once: a flood of status costs the envelope
-        key = (self.stats.cycles, id(self.stats))
-        if self._status_cache is None or self._status_cache[0] != key:
-            self._status_cache = (key, Encoded(self._status()))
-        return self._status_cache[1]
+        return self._snapshot("status", self._status)
 
     def _on_faults(self, args, peer):
         loop = self.loop
-        return {"faults": [f.as_dict() for f in loop.supervisor.history],
-                "latched": loop.fault.as_dict() if loop.fault else None}
+        return self._snapshot("faults", lambda: {
+            "faults": [f.as_dict() for f in loop.supervisor.history],
+            "latched": loop.fault.as_dict() if loop.fault else None})
 
     def _on_stats(self, args, peer):
+        if not args.reset:
+            return self._snapshot("stats", self.stats.as_dict)
         out = self.stats.as_dict()
         if args.reset:
             old = self.stats  # the overrun streak is the supervisor's input: it stays
