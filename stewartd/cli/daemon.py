@@ -49,7 +49,7 @@ def parse_sil_fault(text: str):
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="stewartd", description="Stewart-platform control daemon")
     parser.add_argument("--config", required=True, help="rig configuration (TOML)")
-    parser.add_argument("--backend", default="sil", help="HAL backend (default: sil)")
+    parser.add_argument("--backend", help="HAL backend (default: the rig file's board.backend)")
     parser.add_argument("--socket", default=DEFAULT_SOCKET, help=f"command socket (default {DEFAULT_SOCKET})")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="SIL plant seed")
@@ -66,6 +66,13 @@ def main(argv: list[str] | None = None) -> int:
         permitted_ids(rig, args.config)  # an unknown user or group stops the start here, named
     except ConfigError as err:
         print(str(err), file=sys.stderr)
+        return 1
+    args.backend = args.backend or rig.board.backend
+    from hal.links import budget_for
+
+    link = budget_for(rig, args.backend)  # a rate the board's link cannot carry stops here
+    if link is not None and not link[0].fits:
+        print(f"{args.config}: {link[1]}: {link[0].problem}", file=sys.stderr)
         return 1
     if args.check:
         from stewartd.rig.summary import format_summary, rig_summary

@@ -22,15 +22,18 @@ def _config_check(args: argparse.Namespace) -> int:
     they are reported as problems with their key path, like the file's own."""
     from pathlib import Path
 
+    from hal.links import budget_for
     from stewartd.rig.config import load_rig, system_problems
     from stewartd.rig.summary import format_summary, rig_summary
 
     try:
         rig = load_rig(args.file)
-        if not getattr(args, "no_system", False):
-            problems = system_problems(rig)
-            if problems:
-                raise ConfigError(str(Path(args.file)), problems)  # as load_rig names it
+        problems = [] if getattr(args, "no_system", False) else system_problems(rig)
+        link = budget_for(rig)  # the board's link at the loop rate (None: the simulated rig)
+        if link is not None and not link[0].fits:
+            problems.append((link[1], link[0].problem))
+        if problems:
+            raise ConfigError(str(Path(args.file)), problems)  # as load_rig names it
     except ConfigError as err:
         if args.json:
             print(json.dumps({"ok": False, "file": err.path,
@@ -41,10 +44,19 @@ def _config_check(args: argparse.Namespace) -> int:
             print(str(err), file=sys.stderr)
         return 1
     summary = rig_summary(rig)
+    budgets = [budget_for(rig, name)[0] for name in ("serial", "can")]
+    summary["link_budget"] = {
+        "backend": rig.board.backend,
+        "links": [{"link": b.link, "rate_hz": b.rate_hz, "load": b.load, "limit": b.limit,
+                   "max_rate_hz": b.max_rate_hz, "sample_delay_cycles": b.sample_delay_cycles,
+                   "fits": b.fits, **b.detail} for b in budgets]}
     if args.json:
         print(json.dumps({"ok": True, "file": args.file, "summary": summary}, indent=2))
     else:
         print(format_summary(summary, args.file))
+        print(f"link budget (board.backend = {rig.board.backend!r}; each board link at the loop rate):")
+        for b in budgets:
+            print(f"  {b.describe()}")
     return 0
 
 

@@ -482,6 +482,33 @@ class RigInfo(_Section):
 # The whole rig
 
 
+class SerialLink(_Section):
+    """A board on a serial line (``backend = "serial"``; hal.links has its budget)."""
+
+    device: str = Field(default="/dev/ttyUSB0", min_length=1, max_length=256)
+    baud_rate: Annotated[int, Field(ge=1200, le=12_000_000, strict=True)] = 921_600
+    usb_latency_s: Annotated[float, Field(ge=0, le=0.1, **_F)] = Field(
+        default=0.001, description="a USB-serial adapter's latency timer (FTDI: 16 ms unless set)")
+
+
+class CanLink(_Section):
+    """A board on a CAN bus (``backend = "can"``), through any interface python-can supports."""
+
+    interface: str = Field(default="socketcan", min_length=1, max_length=64)
+    channel: str = Field(default="can0", min_length=1, max_length=256)
+    bitrate: Annotated[int, Field(ge=10_000, le=1_000_000, strict=True)] = 1_000_000
+    base_id: Annotated[int, Field(ge=0, le=0x7F0, strict=True)] = Field(
+        default=0x100, description="the board's first 11-bit identifier (trigger; then samples, commands)")
+
+
+class BoardSettings(_Section):
+    """Which board the daemon drives (``--backend`` overrides it) and its link."""
+
+    backend: str = Field(default="sil", min_length=1, max_length=64)
+    serial: SerialLink = SerialLink()
+    can: CanLink = CanLink()
+
+
 class RigConfig(_Section):
     """A validated rig configuration. Build it with :func:`load_rig` (or :func:`parse_rig`)."""
 
@@ -502,6 +529,7 @@ class RigConfig(_Section):
     trajectory: Trajectory
     supervisor: SupervisorLimits
     daemon: DaemonSettings = DaemonSettings()
+    board: BoardSettings = BoardSettings()
 
     # Derived data: computed once, on first use (the model is frozen, so it cannot go stale).
 
