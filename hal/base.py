@@ -106,11 +106,18 @@ class Board(ABC):
             self.state = BoardState.INACTIVE
 
     def close(self) -> None:
-        if self.state is BoardState.ACTIVE:
-            self._write(self._null, False)
-        if self.state in (BoardState.ACTIVE, BoardState.INACTIVE):
-            self._close()
-        self.state = BoardState.FINALIZED
+        """Null the valves (if ACTIVE) and release the device. Never raises for a board that
+        is gone: its watchdog nulls the valves, and the device is released all the same."""
+        try:
+            if self.state is BoardState.ACTIVE:
+                try:
+                    self._write(self._null, False)
+                except BoardIOError:
+                    pass  # unreachable board: its own watchdog acts
+            if self.state in (BoardState.ACTIVE, BoardState.INACTIVE):
+                self._close()
+        finally:
+            self.state = BoardState.FINALIZED
 
     def reopen(self) -> None:
         """Close and open the device again, valves nulled, back to ACTIVE: the loop's ``reset``

@@ -45,10 +45,15 @@ class Peer(threading.Thread):
         return frame
 
     def run(self):
+        try:
+            self._serve()
+        except OSError:  # the pty closed under it: the test is over
+            return
+
+    def _serve(self):
         while not self.stop:
-            try:
-                data = os.read(self.fd, 4096)
-            except OSError:
+            data = os.read(self.fd, 4096)
+            if not data:
                 return
             for body in self.reader.feed(data):
                 msg = p.decode_body(body, self.channels)
@@ -74,7 +79,9 @@ def pty_board(motion_bed):
     yield make
     for peer in peers:
         peer.stop = True
-    os.close(slave)
+    os.close(slave)  # the peer's read on the master ends (EIO) ...
+    for peer in peers:
+        peer.join(5)  # ... before the master's fd number can be reused by the next test
     os.close(master)
 
 
@@ -144,3 +151,22 @@ def test_link_errors_raise_board_io_errors_and_are_counted(pty_board, mode, mess
 def test_no_board_at_all(motion_bed, tmp_path):
     with pytest.raises(BoardIOError, match="cannot open"):
         SerialBoard(motion_bed, device=str(tmp_path / "ttyUSB9")).configure()
+
+
+def test_closing_a_board_whose_device_is_gone_does_not_raise(motion_bed):
+    master, slave = os.openpty()
+    peer = Peer(master, motion_bed.channel_layout.count)
+    peer.start()
+    board = SerialBoard(motion_bed, device=os.ttyname(slave))
+    board.configure()
+    board.activate()
+    peer.stop = True
+    os.close(master)  # the board's end goes away (an unplugged adapter)
+    with pytest.raises(BoardIOError):
+        for _ in range(3):
+            board.write(np.zeros(6))
+            board.read()
+    board.close()  # the null command cannot go out; the close still completes
+    assert board.state.name == "FINALIZED"
+    os.close(slave)
+    peer.join(5)
