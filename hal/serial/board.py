@@ -28,13 +28,30 @@ from hal.base import Board, BoardIOError, BoardTimeout
 from hal.serial import protocol as p
 
 HELLO_TIMEOUT_S = 0.5
+SYSFS = "/sys"
+
+
+def usb_latency_timer_s(device: str, sysfs: str = SYSFS) -> float | None:
+    """The latency timer of the USB-serial adapter behind ``device`` (an FTDI's
+    ``/sys/bus/usb-serial/devices/ttyUSB0/latency_timer``, in ms), or None when the device is
+    not such an adapter (a native UART, a pseudo-terminal, another OS)."""
+    name = os.path.basename(os.path.realpath(device))
+    try:
+        with open(os.path.join(sysfs, "bus/usb-serial/devices", name, "latency_timer")) as f:
+            return int(f.read().strip()) / 1000.0
+    except (OSError, ValueError):
+        return None
 
 
 class SerialBoard(Board):
     name = "serial"
 
-    def __init__(self, rig, device: str | None = None, baud_rate: int | None = None):
+    def __init__(self, rig, device: str | None = None, baud_rate: int | None = None,
+                 sysfs: str = SYSFS):
         super().__init__(rig)
+        self._sysfs = sysfs
+        #: the adapter's latency timer found at open (None: not a USB-serial adapter)
+        self.usb_latency_s: float | None = None
         s = rig.board.serial
         self.device = device or s.device
         self.baud_rate = baud_rate or s.baud_rate
@@ -55,6 +72,19 @@ class SerialBoard(Board):
 
     def _open(self) -> None:
         import serial  # pyserial
+
+        from hal.links import serial_budget
+
+        latency = usb_latency_timer_s(self.device, self._sysfs)
+        if latency is not None:
+            budget = serial_budget(self.channels, self.baud_rate, self.rig.loop.rate_hz, latency)
+            if not budget.fits:
+                raise BoardIOError(
+                    f"serial: {self.device}'s USB adapter holds input for {latency * 1e3:g} ms "
+                    f"(its latency timer): {budget.problem}. Set it to 1 ms: echo 1 > "
+                    f"/sys/bus/usb-serial/devices/{os.path.basename(os.path.realpath(self.device))}"
+                    "/latency_timer, or the udev rule in docs/serial-board.md")
+        self.usb_latency_s = latency
 
         try:
             self._port = serial.Serial(self.device, self.baud_rate, timeout=0, write_timeout=0)

@@ -107,7 +107,7 @@ def standing_design(rig: RigConfig, law: str) -> tuple[Design, bool, str]:
 def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = None,
              design: Design | str | None = STANDING, seed: int = 0, faults=(), overrides=None,
              initial_pose=None, supervised: bool = True, planner=None,
-             lockstep: bool = False) -> Assembly:
+             lockstep: bool = False, device: str | None = None) -> Assembly:
     """Build and activate the board, and build the loop around it.
 
     - ``controller``: a law by name (default the rig's ``controller.name``);
@@ -117,7 +117,8 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
     - ``seed``, ``faults``, ``overrides``, ``initial_pose``: the simulated rig's (default start:
       hovering at the settled pose); refused for a board that is not simulated;
     - ``planner``: the planner the loop uses (default: inline, at once);
-    - ``lockstep``: the board must run on the simulated clock.
+    - ``lockstep``: the board must run on the simulated clock;
+    - ``device``: a hardware board's device, instead of the rig file's (``--device``).
     """
     from hal.registry import board_class, open_board
 
@@ -127,13 +128,15 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
         raise AssemblyError(f"the lockstep clock drives a simulated board only; {backend!r} "
                             "runs on its own clock")
     if simulated:
+        if device is not None:
+            raise AssemblyError(f"the {backend!r} board has no device")
         options = {"seed": seed, "faults": tuple(faults), "overrides": overrides,
                    "initial_pose": settled_pose(rig) if initial_pose is None else initial_pose}
     elif faults or overrides is not None or initial_pose is not None:
         raise AssemblyError(f"plant faults, overrides and a start pose are for the simulated rig, "
                             f"not the {backend!r} board")
     else:
-        options = {}
+        options = {} if device is None else {"device": device}
     name = controller or rig.controller.name
     law = controller_class(name)
     transfer = None

@@ -729,5 +729,6 @@ class ControlLoop:
                 "pressures_pa": [p if p == p else None for p in self.pressures_pa.tolist()], "valve_v": self.volts.tolist(),
                 "dump_open": self.dump_open, "busy": self.busy, "streaming": self.streaming,
                 "faults": [self.fault.as_dict()] if self.fault else [],
-                "board_errors": dict(self.board_errors),
+                "board_errors": dict(self.board_errors,
+                                     link=dict(getattr(self.board, "link_errors", None) or {})),
                 "fault_history": [f.as_dict() for f in self.supervisor.history[-20:]]}

@@ -170,3 +170,21 @@ def test_closing_a_board_whose_device_is_gone_does_not_raise(motion_bed):
     assert board.state.name == "FINALIZED"
     os.close(slave)
     peer.join(5)
+
+
+def test_a_usb_adapters_16_ms_latency_timer_is_refused_at_open(motion_bed, tmp_path, pty_board):
+    """The adapter's sysfs attribute, in a directory standing in for /sys (this machine has no
+    USB-serial adapter): 16 ms is refused with how to set it, 1 ms is taken."""
+    peer, board = pty_board()
+    name = os.path.basename(os.path.realpath(board.device))
+    attr = tmp_path / "bus/usb-serial/devices" / name / "latency_timer"
+    attr.parent.mkdir(parents=True)
+    attr.write_text("16\n")
+    slow = SerialBoard(motion_bed, device=board.device, sysfs=str(tmp_path))
+    with pytest.raises(BoardIOError, match=r"holds input for 16 ms .* 17 cycles old.*echo 1 >"):
+        slow.configure()
+    attr.write_text("1\n")
+    ok = SerialBoard(motion_bed, device=board.device, sysfs=str(tmp_path))
+    ok.configure()
+    assert ok.usb_latency_s == pytest.approx(0.001) and ok.identity == "test board"
+    ok.close()

@@ -93,6 +93,8 @@ def test_the_transfer_reason_is_stated_and_the_simulated_rig_options_are_refused
         assemble(motion_bed, "own-clock", lockstep=True)
     with pytest.raises(AssemblyError, match="for the simulated rig"):
         assemble(motion_bed, "own-clock", initial_pose=np.zeros(6))
+    with pytest.raises(AssemblyError, match="has no device"):
+        assemble(motion_bed, "sil", device="/dev/ttyUSB0")
     from hal.base import Board
 
     with pytest.raises(BoardStateError, match="its own clock"):  # the base's, for any board
