@@ -77,6 +77,8 @@ def test_a_stop_on_the_way_up_stays_with_the_transfer_law(motion_bed):
 def test_the_transfer_reason_is_stated_and_the_simulated_rig_options_are_refused_for_hardware(
         motion_bed, monkeypatch):
     """A board on its own clock takes no plant faults or start pose, and no lockstep clock."""
+    with pytest.raises(AssemblyError, match="has no device"):
+        assemble(motion_bed, "sil", device="/dev/ttyUSB0")
     asm = assemble(_rig(motion_bed, "robust-lyapunov"), "sil")
     assert "Assumption 2" in asm.transfer or "lambda" in asm.transfer.lower(), asm.transfer
     asm.close()
@@ -93,8 +95,6 @@ def test_the_transfer_reason_is_stated_and_the_simulated_rig_options_are_refused
         assemble(motion_bed, "own-clock", lockstep=True)
     with pytest.raises(AssemblyError, match="for the simulated rig"):
         assemble(motion_bed, "own-clock", initial_pose=np.zeros(6))
-    with pytest.raises(AssemblyError, match="has no device"):
-        assemble(motion_bed, "sil", device="/dev/ttyUSB0")
     from hal.base import Board
 
     with pytest.raises(BoardStateError, match="its own clock"):  # the base's, for any board
