@@ -39,10 +39,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-#: serial protocol version 1: fixed bytes of a frame around its payload
-SERIAL_SAMPLE_HEADER_BYTES = 1 + 2 + 1 + 4  # type, sequence, flags, timestamp_us
-SERIAL_COMMAND_HEADER_BYTES = 1 + 2 + 1  # type, sequence, flags
-SERIAL_CRC_BYTES = 2
+from hal.serial import protocol as serial_protocol
+from hal.serial.protocol import codes_bytes
+
+#: serial protocol version 1 (hal.serial.protocol): fixed bytes of a frame around its codes
+SERIAL_SAMPLE_HEADER_BYTES = serial_protocol.SAMPLE_HEAD.size  # type, sequence, flags, time_us
+SERIAL_COMMAND_HEADER_BYTES = serial_protocol.COMMAND_HEAD.size  # type, sequence, flags
+SERIAL_CRC_BYTES = serial_protocol.CRC_BYTES
 SERIAL_BITS_PER_BYTE = 10  # start, eight data bits, stop
 VALVES = 6
 CODE_BITS = 12
@@ -53,9 +56,8 @@ CAN_LOAD_LIMIT = 0.7
 MAX_SAMPLE_DELAY_CYCLES = 2
 
 
-def packed_bytes(codes: int, bits: int = CODE_BITS) -> int:
-    """Bytes of ``codes`` values of ``bits`` bits packed end to end."""
-    return math.ceil(codes * bits / 8)
+#: bytes of so many 12-bit codes packed end to end (the serial protocol's, and CAN's)
+packed_bytes = codes_bytes
 
 
 def cobs_bytes(n: int) -> int:
@@ -82,7 +84,7 @@ def can_frame_bits(data_bytes: int) -> int:
 def can_cycle_frames(channels: int) -> list[int]:
     """Data bytes of each frame of one cycle: trigger, samples, commands."""
     full, rest = divmod(channels, CAN_CHANNELS_PER_FRAME)
-    samples = [8] * full + ([packed_bytes(rest, CODE_BITS) + 1] if rest else [])
+    samples = [8] * full + ([packed_bytes(rest) + 1] if rest else [])
     return [1, *samples, 8, 3]
 
 

@@ -30,8 +30,11 @@ MAX_FRAME_BYTES = 512  #: a COBS frame longer than this is noise, not a frame
 MAX_IDENTITY_BYTES = 32
 FLAG_DUMP, FLAG_ENABLE = 0x01, 0x02
 FLAG_WATCHDOG, FLAG_AD_OVERRUN, FLAG_COMMAND_CRC = 0x01, 0x02, 0x04
-_SAMPLE_HEAD = struct.Struct(">cHBI")
-_COMMAND_HEAD = struct.Struct(">cHB")
+#: a sample frame's body before its codes: type, sequence, flags, board time (us)
+SAMPLE_HEAD = struct.Struct(">cHBI")
+#: a command frame's body before its codes: type, sequence, flags
+COMMAND_HEAD = struct.Struct(">cHB")
+CRC_BYTES = 2
 
 
 class ProtocolError(ValueError):
@@ -86,7 +89,7 @@ def cobs_decode(data: bytes) -> bytes:
 
 def frame(body: bytes) -> bytes:
     """A frame on the wire: COBS of ``body + CRC``, then 0x00."""
-    return cobs_encode(body + crc16(body).to_bytes(2, "big")) + b"\x00"
+    return cobs_encode(body + crc16(body).to_bytes(CRC_BYTES, "big")) + b"\x00"
 
 
 def pack_codes(codes) -> bytes:
@@ -147,30 +150,30 @@ def encode_hello(identity: str, channels: int, version: int = PROTOCOL_VERSION) 
 
 
 def encode_sample(sequence: int, flags: int, board_time_us: int, codes) -> bytes:
-    return frame(_SAMPLE_HEAD.pack(SAMPLE, sequence & 0xFFFF, flags, board_time_us & 0xFFFFFFFF)
+    return frame(SAMPLE_HEAD.pack(SAMPLE, sequence & 0xFFFF, flags, board_time_us & 0xFFFFFFFF)
                  + pack_codes(codes))
 
 
 def encode_command(sequence: int, flags: int, codes) -> bytes:
     if len(codes) != 6:
         raise ValueError(f"a command carries six valve codes, not {len(codes)}")
-    return frame(_COMMAND_HEAD.pack(COMMAND, sequence & 0xFFFF, flags) + pack_codes(codes))
+    return frame(COMMAND_HEAD.pack(COMMAND, sequence & 0xFFFF, flags) + pack_codes(codes))
 
 
 def decode_body(body: bytes, channels: int | None = None):
     """A checked body (CRC removed) as :class:`Hello`, :class:`Sample` or :class:`Command`."""
     kind = body[:1]
     if kind == SAMPLE:
-        if channels is None or len(body) != _SAMPLE_HEAD.size + codes_bytes(channels):
+        if channels is None or len(body) != SAMPLE_HEAD.size + codes_bytes(channels):
             raise ProtocolError(f"sample frame of {len(body)} bytes; {channels} channels take "
-                                f"{_SAMPLE_HEAD.size + codes_bytes(channels or 0)}")
-        _, seq, flags, t_us = _SAMPLE_HEAD.unpack_from(body)
-        return Sample(seq, flags, t_us, tuple(unpack_codes(body[_SAMPLE_HEAD.size:], channels)))
+                                f"{SAMPLE_HEAD.size + codes_bytes(channels or 0)}")
+        _, seq, flags, t_us = SAMPLE_HEAD.unpack_from(body)
+        return Sample(seq, flags, t_us, tuple(unpack_codes(body[SAMPLE_HEAD.size:], channels)))
     if kind == COMMAND:
-        if len(body) != _COMMAND_HEAD.size + codes_bytes(6):
-            raise ProtocolError(f"command frame of {len(body)} bytes; it takes {_COMMAND_HEAD.size + 9}")
-        _, seq, flags = _COMMAND_HEAD.unpack_from(body)
-        return Command(seq, flags, tuple(unpack_codes(body[_COMMAND_HEAD.size:], 6)))
+        if len(body) != COMMAND_HEAD.size + codes_bytes(6):
+            raise ProtocolError(f"command frame of {len(body)} bytes; it takes {COMMAND_HEAD.size + 9}")
+        _, seq, flags = COMMAND_HEAD.unpack_from(body)
+        return Command(seq, flags, tuple(unpack_codes(body[COMMAND_HEAD.size:], 6)))
     if kind == HELLO:
         if len(body) < 3:
             raise ProtocolError("hello frame too short")

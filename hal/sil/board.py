@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from hal.base import Board, BoardIOError, BoardTimeout
-from hal.sil.plant import BOARD_FAULTS, Fault, HydraulicPlant, PlantOverrides
+from hal.sil.plant import Fault, HydraulicPlant, PlantOverrides
 
 
 class SilBoard(Board):
@@ -33,14 +33,14 @@ class SilBoard(Board):
     def _read(self):
         plant = self.plant
         t = plant.time_s
-        for f in plant.active_faults:
-            if f.kind in BOARD_FAULTS and t < f.at_s + f.duration_s:
-                # lockstep time does not pass while a read waits: the timeout is at once
-                if f.kind == "board_timeout":
-                    raise BoardTimeout(f"sil: no sample within {self.read_timeout_s * 1e3:.2f} ms "
-                                       f"(simulated link fault since {f.at_s:.3f} s)")
-                raise BoardIOError(f"sil: sample frame failed its check (simulated link fault "
-                                   f"since {f.at_s:.3f} s)")
+        if t < plant.link_fault_until_s:
+            f = plant.link_fault
+            # lockstep time does not pass while a read waits: the timeout is at once
+            if f.kind == "board_timeout":
+                raise BoardTimeout(f"sil: no sample within {self.read_timeout_s * 1e3:.2f} ms "
+                                   f"(simulated link fault since {f.at_s:.3f} s)")
+            raise BoardIOError(f"sil: sample frame failed its check (simulated link fault "
+                               f"since {f.at_s:.3f} s)")
         return t, plant.read()
 
     def _reopen(self) -> None:

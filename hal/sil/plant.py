@@ -164,6 +164,10 @@ class HydraulicPlant:
         self._lvdt_break = np.zeros(6, dtype=bool)
         self._lvdt_frozen = np.full(6, np.nan)
         self._noise_until_s = -1.0
+        #: the board-link fault in force (``BOARD_FAULTS``) and until when; the SIL board
+        #: looks at these on every read
+        self.link_fault: Fault | None = None
+        self.link_fault_until_s = -1.0
         self._noise_rms_v = 0.0
         self._faults = _FaultState()
         for f in faults:
@@ -370,6 +374,10 @@ class HydraulicPlant:
             elif f.kind == "noise_burst":
                 self._noise_until_s = f.at_s + f.duration_s
                 self._noise_rms_v = f.rms_v
+            elif f.kind in BOARD_FAULTS:
+                # overlapping link faults: the link fails until the last of them ends
+                self.link_fault = f
+                self.link_fault_until_s = max(self.link_fault_until_s, f.at_s + f.duration_s)
 
     def step(self, valve_v, dt_s: float, dump_open: bool | None = None) -> None:
         """Advance by ``dt_s`` with ``valve_v`` (six volts) written to the DA at the start and

@@ -528,14 +528,21 @@ def _record(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def _state_and_faults(header: dict, row: dict) -> tuple[str, list[str]]:
+    """A telemetry sample's state name and latched fault codes, by the header's tables."""
+    meta = header["meta"]
+    states = {code: name for name, code in meta["state_codes"].items()}
+    bits = int(row["faults"][0])
+    return (states.get(int(row["state"][0]), "?"),
+            [code for i, code in enumerate(meta["fault_bits"]) if bits >> i & 1])
+
+
 def format_watch(header: dict, row: dict) -> str:
     """The live view of one telemetry sample (``row``: field -> 1-D array)."""
     import math
 
     meta = header["meta"]
-    states = {code: name for name, code in meta["state_codes"].items()}
-    bits = int(row["faults"][0])
-    faults = [code for i, code in enumerate(meta["fault_bits"]) if bits >> i & 1]
+    state, faults = _state_and_faults(header, row)
     pc, pm = row["pose_cmd"], row["pose_est"]
 
     def pose(p):
@@ -543,7 +550,7 @@ def format_watch(header: dict, row: dict) -> str:
                 f"{math.degrees(p[3]):+6.2f} {math.degrees(p[4]):+6.2f} {math.degrees(p[5]):+6.2f} deg")
     pr = row["pressures_pa"]
     lines = [
-        f"{meta['rig']}  t {row['t_s'][0]:9.3f} s  state {states.get(int(row['state'][0]), '?')}"
+        f"{meta['rig']}  t {row['t_s'][0]:9.3f} s  state {state}"
         + (f"  FAULT {', '.join(faults)}" if faults else ""),
         "             surge    sway   heave        roll  pitch    yaw",
         f"command  {pose(pc)}",
@@ -565,10 +572,7 @@ def watch_table(header: dict, row: dict):
     from rich.table import Table
 
     meta = header["meta"]
-    states = {code: name for name, code in meta["state_codes"].items()}
-    bits = int(row["faults"][0])
-    faults = [code for i, code in enumerate(meta["fault_bits"]) if bits >> i & 1]
-    state = states.get(int(row["state"][0]), "?")
+    state, faults = _state_and_faults(header, row)
     title = f"{meta['rig']}  t {row['t_s'][0]:.3f} s  state {state}"
     table = Table(title=title + (f"  [bold red]FAULT {', '.join(faults)}[/]" if faults else ""),
                   title_justify="left")
@@ -626,8 +630,8 @@ def _watch(args: argparse.Namespace) -> int:
 
     console = Console()
     # a terminal gets a live table (rich redraws it in place); a pipe gets plain text blocks
-    live = (Live(console=console, refresh_per_second=10, auto_refresh=False)
-            if console.is_terminal else nullcontext())
+    tty = console.is_terminal
+    live = Live(console=console, refresh_per_second=10, auto_refresh=False) if tty else nullcontext()
     shown = 0
     try:
         with conn, live:
@@ -638,7 +642,7 @@ def _watch(args: argparse.Namespace) -> int:
                 if "telemetry" not in msg:
                     continue
                 row = _last_row(header, msg["telemetry"])
-                if live is not None and hasattr(live, "update"):
+                if tty:
                     live.update(watch_table(header, row), refresh=True)
                 else:
                     print(format_watch(header, row) + "\n", flush=True)

@@ -18,12 +18,12 @@ class ChannelMap:
 
     def __init__(self, rig: RigConfig):
         io, legs = rig.io, rig.legs
-        layout = self.layout = rig.channel_layout
-        self._lvdt = slice(0, 6) if layout.lvdt_contiguous else layout.lvdt_index
-        first = int(layout.pressure_index[0])
-        self._pressures = slice(first, first + 14) if layout.pressures_contiguous else None
+        layout = rig.channel_layout
+        self._lvdt = layout.lvdt
+        self._pressures = layout.pressures
         self._present = np.flatnonzero(layout.pressure_present)
         self._present_ch = layout.pressure_index[self._present]
+        self._p_out = np.full(14, np.nan)  # the gathered pressures (NaN where not measured)
         vlo, vhi = io.lvdt_range_v
         self._m_per_v = legs.stroke_m / (vhi - vlo)
         self._m_at_0v = legs.min_length_m - vlo * self._m_per_v
@@ -33,19 +33,15 @@ class ChannelMap:
         self._pa_at_0v = plo - pvlo * self._pa_per_v
         self.lvdt_rails_v = (io.ad_range_v[0], io.ad_range_v[0] + (2**io.ad_bits - 1) * io.ad_step_v)
 
-    def lvdt_volts(self, volts: np.ndarray) -> np.ndarray:
-        """The six LVDT channels of a sample, leg 1 first."""
-        return volts[self._lvdt]
-
     def leg_lengths_m(self, volts: np.ndarray) -> np.ndarray:
         return self._m_at_0v + self._m_per_v * volts[self._lvdt]
 
     def pressures_pa(self, volts: np.ndarray) -> np.ndarray:
         """(14,) chambers A1, B1, ..., A6, B6, supply, return in Pa (gauge); NaN where the
-        rig has no transducer."""
+        rig has no transducer (then a buffer of the map's, rewritten by the next call)."""
         if self._pressures is not None:
             return self._pa_at_0v + self._pa_per_v * volts[self._pressures]
-        out = np.full(14, np.nan)
+        out = self._p_out
         out[self._present] = self._pa_at_0v + self._pa_per_v * volts[self._present_ch]
         return out
 

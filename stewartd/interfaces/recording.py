@@ -74,8 +74,6 @@ _POSE_COMPONENTS = ("surge_m", "sway_m", "heave_m", "roll_rad", "pitch_rad", "ya
 _PRESSURE_COMPONENTS = tuple(f"p_{c}{leg}_pa" for leg in range(1, 7) for c in "ab") + (
     "p_supply_pa", "p_return_pa")
 
-_LEN = PREFIX  # the length prefix of the sockets' frames
-_MAX_FRAME_BYTES = MAX_PAYLOAD_BYTES
 # Bound on a data frame's msgpack overhead beyond the raw arrays: the map headers, "n" and
 # its value, and per field its key and a bin header (5 bytes). Generous on purpose; it only
 # serves to tell a corrupt length prefix from a truncated frame.
@@ -220,7 +218,7 @@ class Recorder:
         if isinstance(frame_cycles, bool) or not isinstance(frame_cycles, int) or frame_cycles < 1:
             raise TelemetryValueError(f"frame_cycles must be an integer >= 1, got {frame_cycles!r}")
         names = _select(fields)
-        if _max_frame_bytes(names, frame_cycles) > _MAX_FRAME_BYTES:
+        if _max_frame_bytes(names, frame_cycles) > MAX_PAYLOAD_BYTES:
             raise TelemetryValueError(f"frame_cycles {frame_cycles} makes a frame larger than "
                                       f"the 4-byte length prefix allows")
         header = make_header(config_text, meta, names, frame_cycles)
@@ -446,10 +444,10 @@ def read_recording(path) -> Recording:
     """
     p = Path(path)
     with open(p, "rb") as fh:
-        prefix = fh.read(_LEN.size)
-        if len(prefix) < _LEN.size:
+        prefix = fh.read(PREFIX.size)
+        if len(prefix) < PREFIX.size:
             raise TelemetryFormatError(p, 0, f"file too short for a header ({len(prefix)} bytes)")
-        (length,) = _LEN.unpack(prefix)
+        (length,) = PREFIX.unpack(prefix)
         payload = fh.read(length)
         if len(payload) < length:
             raise TelemetryFormatError(p, 0, f"header truncated: {len(payload)} of {length} bytes")
@@ -462,14 +460,14 @@ def read_recording(path) -> Recording:
         truncated = False
         frame = 0
         while True:
-            prefix = fh.read(_LEN.size)
+            prefix = fh.read(PREFIX.size)
             if not prefix:
                 break
             frame += 1
-            if len(prefix) < _LEN.size:
+            if len(prefix) < PREFIX.size:
                 truncated = True
                 break
-            (length,) = _LEN.unpack(prefix)
+            (length,) = PREFIX.unpack(prefix)
             if length > max_len:
                 raise TelemetryFormatError(
                     p, frame, f"length prefix {length} bytes exceeds the largest possible frame "

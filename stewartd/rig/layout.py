@@ -67,12 +67,17 @@ class ChannelLayout:
         object.__setattr__(self, "pressure_index", pidx)
         #: the LVDTs are channels 0..5 (the hot path then slices instead of gathering)
         object.__setattr__(self, "lvdt_contiguous", bool(np.array_equal(lvdt, np.arange(6))))
+        #: what picks the six LVDT channels out of a sample: a slice where they are contiguous
+        object.__setattr__(self, "lvdt", slice(0, 6) if self.lvdt_contiguous else lvdt)
         present = pidx >= 0
         object.__setattr__(self, "pressure_present", present)
         first = int(pidx[0]) if present.all() else -1
         #: the 14 pressures are channels first .. first+13, in stewartd's order
         object.__setattr__(self, "pressures_contiguous",
                            bool(present.all() and np.array_equal(pidx, np.arange(first, first + 14))))
+        #: the slice of the 14 pressures where they are contiguous, else None (gathered)
+        object.__setattr__(self, "pressures",
+                           slice(first, first + 14) if self.pressures_contiguous else None)
 
     @classmethod
     def standard(cls) -> ChannelLayout:

@@ -268,8 +268,6 @@ class Daemon:
         self._endpoints = {ep.name: ep for ep in self.endpoints}
         if len(self._endpoints) != len(self.endpoints):
             raise ValueError(f"endpoint names must differ: {[ep.name for ep in self.endpoints]}")
-        #: the unix socket (the first endpoint), which the start-up answers 'starting' on
-        self.server = self.endpoints[0]
         for ep in self.endpoints:
             ep.set_handler(self.dispatch, on_internal_error=self._internal_error,
                            on_disconnect=self._disconnected)
@@ -418,10 +416,9 @@ class Daemon:
         if not args.reset:
             return self._snapshot("stats", self.stats.as_dict)
         out = self.stats.as_dict()
-        if args.reset:
-            old = self.stats  # the overrun streak is the supervisor's input: it stays
-            self.stats = LoopStats(Histogram(), Histogram(), streak=old.streak)
-            log.info("stats_reset", uid=peer.uid)
+        old = self.stats  # the overrun streak is the supervisor's input: it stays
+        self.stats = LoopStats(Histogram(), Histogram(), streak=old.streak)
+        log.info("stats_reset", uid=peer.uid)
         return out
 
     def _on_setpoint(self, args, peer):
@@ -636,10 +633,6 @@ class Daemon:
         return (loop.state in (State.OFF, State.STANDBY, State.ESTOP)
                 or (loop.state is State.FAULT and not loop.regulating_fault))
 
-    def _parking_now(self) -> bool:
-        """On its way to the settled pose (a park, or a fault's park)."""
-        return self.loop.parking
-
     # -- the clock ------------------------------------------------------------------------------
 
     def _after_cycle(self) -> None:
@@ -697,7 +690,7 @@ class Daemon:
                     if self._at_rest():
                         log.info("stopped_at_rest", state=self.loop.state.value, park_attempts=attempts)
                         break
-                    if st.cycles >= next_try and not self._parking_now():
+                    if st.cycles >= next_try and not self.loop.parking:
                         # bring it to rest; if that cannot start, hold and try again each second
                         attempts += 1
                         next_try = st.cycles + int(self.rig.loop.rate_hz)

@@ -237,24 +237,25 @@ class ControlLoop:
 
     # -- commands --------------------------------------------------------------------------
 
-    def _segment(self, profile: Profile, after: State, internal: bool = False,
-                 redesign: bool = False) -> int | None:
-        """Follow ``profile``: the loop's own engage, park and fade (``internal``) as a
-        :class:`LiveMove`, checked now; an operator's motion checked in full by
+    def _move_to(self, a, b, after: State) -> None:
+        """The loop's own moves (engage, park, a fault's fade or park): a :class:`LiveMove`
+        from ``a`` to ``b`` timed so the hydraulics can follow it, checked now and followed from
+        the next cycle, never planned (so it does not wait for the planning process)."""
+        move = LiveMove(self.rig, a, b, transfer_time_s(self.rig, a, b))
+        try:
+            move.check(self.rig)
+        except ValueError as err:
+            raise CommandRefused(self.state, str(err)) from None
+        self._cancel("replaced by a new motion")
+        self._traj, self._k, self._after = move, 0, after
+
+    def _segment(self, profile: Profile, after: State, redesign: bool = False) -> int | None:
+        """Follow an operator's motion, checked in full by
         :func:`stewartd.runtime.planner.plan_segment`. With the inline
         planner it is planned now (a refusal raises) and followed from the next cycle, and None
         is returned. With the planning process the request goes out and its ticket is returned:
         the loop holds where it is until the answer comes (:meth:`_take_plan`), and the answer
         lands in :attr:`plans_done`. ``redesign``: the robust law gets bounds for this profile."""
-        if internal:  # the loop's own moves: followed live, never planned (LiveMove)
-            move = LiveMove(self.rig, profile.a, profile.b, profile.duration_s)
-            try:
-                move.check(self.rig)
-            except ValueError as err:
-                raise CommandRefused(self.state, str(err)) from None
-            self._cancel("replaced by a new motion")
-            self._traj, self._k, self._after = move, 0, after
-            return None
         design_for = self._standing.name if redesign and self._standing.needs_design else None
         try:
             ticket = self.planner.submit(profile, design_for)
@@ -330,12 +331,11 @@ class ControlLoop:
         self._hold_here()  # while the rise is planned
         start = self.pose_meas.copy() if np.all(np.isfinite(self.pose_meas)) else self.settled
         self.pose_cmd[:] = start  # the command while the rise is planned: where it is
-        ticket = self._segment(MoveProfile(start, self.neutral, self.transfer_time_s(start, self.neutral)),
-                               State.ENGAGED, internal=True)
+        self._move_to(start, self.neutral, State.ENGAGED)
         self.supervisor.reset_timers()
         self.supervisor.host_seen()
         self.state = State.ENGAGING
-        return ticket
+        return None
 
     def park(self) -> int | None:
         if self.state not in (State.ENGAGED, State.ENGAGING):
@@ -343,15 +343,13 @@ class ControlLoop:
         return self._start_park()
 
     def _start_park(self) -> int | None:
-        a = self._current_pose_cmd()
         self._hold_here()
         self._up = False
-        ticket = self._segment(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
-                               State.STANDBY, internal=True)
+        self._move_to(self._current_pose_cmd(), self.settled, State.STANDBY)
         if self.state is not State.FAULT:
             self.state = State.PARKING
         self.streaming = False
-        return ticket
+        return None
 
     @property
     def regulating_fault(self) -> bool:
@@ -539,21 +537,19 @@ class ControlLoop:
             self._traj = None
             self._cancel(f"fault {fault.code}")
         elif fault.reaction == Reaction.FADE:
-            a = self._current_pose_cmd()
             self._hold_here()
-            self._segment_safe(MoveProfile(a, self.neutral, self.transfer_time_s(a, self.neutral)), State.FAULT)
+            self._fault_move(self.neutral, State.FAULT)
         elif fault.reaction == Reaction.PARK or fault.reaction == Reaction.HOLD:
             self._traj = None
             self._cancel(f"fault {fault.code}")
             self._hold_here()
             if fault.reaction == Reaction.PARK:
-                a = self._current_pose_cmd()
-                self._segment_safe(MoveProfile(a, self.settled, self.transfer_time_s(a, self.settled)),
-                                   State.STANDBY)
+                self._fault_move(self.settled, State.STANDBY)
 
-    def _segment_safe(self, profile, after):
+    def _fault_move(self, b, after):
+        """A fault's fade or park from the commanded pose; one that cannot be made holds."""
         try:
-            self._segment(profile, after, internal=True)
+            self._move_to(self._current_pose_cmd(), b, after)
         except (ValueError, CommandRefused) as err:
             self._traj = None  # cannot plan a way back: hold where we are
             self._pending = None
@@ -649,10 +645,7 @@ class ControlLoop:
             watch_host=self.streaming and state is _ENGAGED and not self.busy,
             y_cmd=self._y_sp if controlling else None)
         if fault is not None:
-            if state is not _FAULT and state is not _ESTOP:
-                self._latch(fault)
-            elif self.fault is not None and fault.reaction > self.fault.reaction:
-                self._latch(fault)
+            self._latch_unless_worse_held(fault)
             state = self.state
         # output
         null = state is _OFF or state is _STANDBY or state is _ESTOP or (
@@ -685,13 +678,18 @@ class ControlLoop:
         self.cycles += 1
         return CycleOutput(out, self.dump_open)
 
-    def _raise_fault(self, fault: Fault) -> None:
-        """A fault the loop itself finds: recorded, and latched unless a worse one holds."""
-        self.supervisor.record(fault)
-        if self.state is not State.FAULT and self.state is not State.ESTOP:
+    def _latch_unless_worse_held(self, fault: Fault) -> None:
+        """Latch ``fault`` unless the loop is in a fault at least as severe (or in ESTOP)."""
+        if self.state is not _FAULT and self.state is not _ESTOP:
             self._latch(fault)
         elif self.fault is not None and fault.reaction > self.fault.reaction:
             self._latch(fault)
+
+    def _raise_fault(self, fault: Fault) -> None:
+        """A fault the loop itself finds (the supervisor's checks record theirs): recorded, and
+        latched unless a worse one holds."""
+        self.supervisor.record(fault)
+        self._latch_unless_worse_held(fault)
 
     def _board_failed(self, op: str, err: BoardIOError) -> CycleOutput:
         """A board error or timeout (ros2_control's read/write error return): counted, the

@@ -141,16 +141,12 @@ class PlanResult:
     info: dict | None = None  #: a run's scenario: name, excited_axes, duration_s
 
 
-def plan_segment(rig: RigConfig, profile: Profile) -> LegTrajectory:
+def plan_segment(rig: RigConfig, profile) -> tuple[LegTrajectory, dict | None]:
     """Sample an operator's motion at the loop rate and check it in full (a move's minimum
     duration, :func:`check_trajectory`: workspace with margin, axis limits, leg speed and
-    acceleration). The loop's own engage, park and fade are never planned here
-    (``loop.LiveMove`` checks them). Raises :class:`PlanRefused`."""
-    return plan_with_info(rig, profile)[0]
-
-
-def plan_with_info(rig: RigConfig, profile) -> tuple[LegTrajectory, dict | None]:
-    """:func:`plan_segment`, and for a :class:`ProfileRecipe` what it says of its scenario."""
+    acceleration); for a :class:`ProfileRecipe`, also what it says of its scenario (else
+    None). The loop's own engage, park and fade are never planned here (``loop.LiveMove``
+    checks them). Raises :class:`PlanRefused`."""
     info = None
     if isinstance(profile, ProfileRecipe):
         recipe = profile
@@ -201,7 +197,7 @@ def _plan(rig, profile, controller_name
     """Plan a request; every failure is an answer (traj None, error): the words of a refusal,
     or for anything unexpected its type only (the details are not for the client)."""
     try:
-        traj, info = plan_with_info(rig, profile)
+        traj, info = plan_segment(rig, profile)
         design = design_segment(rig, traj, controller_name) if controller_name else None
         return traj, design, None, info
     except (ValueError, ArithmeticError) as err:

@@ -177,7 +177,7 @@ class Supervisor:
         self.rig = rig
         self.limits = Limits.from_rig(rig)
         layout = rig.channel_layout
-        self._lvdt = slice(0, 6) if layout.lvdt_contiguous else layout.lvdt_index
+        self._lvdt = layout.lvdt
         present = layout.chambers_present
         #: the chamber pressures the rig measures (indices into the 14), all twelve on the paper's
         self._chambers = None if present.all() else [int(i) for i in np.flatnonzero(present)]

@@ -20,7 +20,7 @@ def test_every_command_has_one_handler_in_the_dispatcher(motion_bed, tmp_path):
     try:
         assert set(daemon.handlers) == set(COMMANDS)
     finally:
-        daemon.server.close()
+        daemon.endpoints[0].close()
         asm.close()
 
 
