@@ -12,21 +12,9 @@ import os
 import sys
 
 from stewartd.errors import ConfigError, StewartdError
+from stewartd.runtime.logs import configure_logging
 
 DEFAULT_SOCKET = "/run/stewartd/stewartd.sock"
-
-
-def _configure_logging() -> None:
-    import structlog
-
-    tty = sys.stderr.isatty()
-    renderer = structlog.dev.ConsoleRenderer() if tty else structlog.processors.JSONRenderer()
-    # tracebacks (an internal error's) rendered into the event, never to the client
-    tracebacks = [] if tty else [structlog.processors.format_exc_info]
-    structlog.configure(processors=[structlog.processors.add_log_level,
-                                    structlog.processors.TimeStamper(fmt="iso"), *tracebacks,
-                                    renderer],
-                        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr))
 
 
 def parse_sil_fault(text: str):
@@ -84,18 +72,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.clock == "lockstep" and args.backend != "sil":
         print("stewartd: --clock lockstep drives the simulated rig only (--backend sil)", file=sys.stderr)
         return 2
-    _configure_logging()
+    configure_logging()
     import structlog
 
     from stewartd.runtime.assembly import assemble
-    from stewartd.runtime.daemon import Daemon, open_server
+    from stewartd.runtime.daemon import Daemon, server_options
+    from stewartd.runtime.frontend import FrontendError, FrontendLink
 
     # Start-up order: the single-instance lock and the socket first, and only then the board:
     # a second daemon must fail before it touches the hardware of the first.
     server = lock = planner = None
     try:
         lock = take_lock(args.socket)
-        server = open_server(rig, args.socket)
+        # the socket is served by the front-end process (it answers `starting` meanwhile)
+        server = FrontendLink(args.socket, server_options(rig), rig.daemon.max_upload_bytes,
+                              avoid_cpu=rig.loop.cpu)
         removed = remove_stale_files()
         if removed:
             structlog.get_logger("stewartd").info("stale_files_removed", files=removed)
@@ -107,9 +98,9 @@ def main(argv: list[str] | None = None) -> int:
             from stewartd.runtime.planner import ProcessPlanner
 
             planner = ProcessPlanner(config_text, args.config)
-        with answering_starting(server):  # building takes seconds (a cold numba cache: 20 s)
-            assembly = assemble(rig, args.backend, seed=args.seed, faults=faults, planner=planner,
-                                lockstep=args.clock == "lockstep", device=args.device)
+        # (building takes seconds: a cold numba cache, 20 s)
+        assembly = assemble(rig, args.backend, seed=args.seed, faults=faults, planner=planner,
+                            lockstep=args.clock == "lockstep", device=args.device)
         log = structlog.get_logger("stewartd")
         if assembly.transfer:
             log.info("transfer_controller", law=rig.controller.name, transfer="pd",
@@ -121,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
                         missing_transducers=list(rig.channel_layout.missing),
                         effect="those pressures read NaN; the checks that need them are skipped")
         daemon = Daemon(assembly, server, clock=args.clock, config_text=config_text)
-    except (OSError, ValueError, StewartdError) as err:
+    except (OSError, ValueError, StewartdError, FrontendError) as err:
         if planner is not None:
             planner.close()
         if server is not None:
@@ -131,31 +122,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stewartd: cannot start: {err}", file=sys.stderr)
         return 1
     return daemon.run()
-
-
-class answering_starting:
-    """While the loop is built, a thread polls the socket, so that clients get ``starting``
-    at once rather than a timeout. The loop's thread does not touch the server meanwhile, and
-    the thread is joined before the daemon takes the server over."""
-
-    def __init__(self, server):
-        import threading
-
-        self.server = server
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="stewartd-starting", daemon=True)
-
-    def _serve(self) -> None:
-        while not self._done.wait(0.01):
-            self.server.poll(0.005)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._done.set()
-        self._thread.join()
 
 
 def take_lock(socket_path: str) -> int:

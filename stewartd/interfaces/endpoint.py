@@ -121,5 +121,11 @@ class Endpoint(ABC):
     def fail(self, deferred: Deferred, code: str, message: str, field: str | None = None) -> bool:
         """The refusal of a deferred request."""
 
+    def spooled_uploads(self, client_id: int) -> tuple[tuple[str, str], ...] | None:
+        """The finished uploads ``(name, path)`` that come with the ``run`` being dispatched
+        from an endpoint that keeps its clients' uploads itself (the front-end process);
+        ``None``: the daemon keeps this endpoint's uploads."""
+        return None
+
     @abstractmethod
     def close(self) -> None: ...

@@ -285,6 +285,13 @@ class Encoded:
     def __init__(self, result: Mapping):
         self.payload = msgpack.packb(dict(result), use_bin_type=True, default=_to_msgpack)
 
+    @classmethod
+    def from_payload(cls, payload: bytes) -> Encoded:
+        """One encoded elsewhere (the loop's snapshot, relayed by the front-end process)."""
+        out = cls.__new__(cls)
+        out.payload = bytes(payload)
+        return out
+
 
 _OK_HEAD = b"\x83\xa2id"
 _OK_MID = b"\xa2ok\xc3\xa6result"

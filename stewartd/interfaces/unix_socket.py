@@ -83,6 +83,7 @@ from stewartd.interfaces.framing import (
     FrameTooLarge,
     Limits,
     encode_frame,
+    frame_bytes,
 )
 from stewartd.interfaces.messages import (
     COMMANDS,
@@ -378,15 +379,29 @@ class CommandServer(Endpoint):
         self._enqueue(client, encode_frame(obj), self._carry)
         return not client.dead
 
-    def complete(self, deferred: Deferred, result: Mapping) -> bool:
-        """Send the reply a handler deferred; False when its client has gone."""
+    def push_payload(self, client_id: int, payload: bytes) -> bool:
+        """:meth:`push` of a message encoded already (msgpack of a map without ``"id"``: the
+        loop's telemetry, relayed by the front-end process)."""
+        if self._closed:
+            raise ServerClosedError("the command server is closed")
+        client = self._clients.get(client_id)
+        if client is None or client.closing:
+            return False
+        self._enqueue(client, frame_bytes(payload), self._carry)
+        return not client.dead
+
+    def complete(self, deferred: Deferred, result: Mapping | Encoded) -> bool:
+        """Send the reply a handler deferred (a map, or one already encoded); False when its
+        client has gone."""
+        if isinstance(result, Encoded):
+            return self._send_deferred(deferred, None, result)
         return self._send_deferred(deferred, ok_reply(deferred.request_id, result))
 
     def fail(self, deferred: Deferred, code: str, message: str, field: str | None = None) -> bool:
         """Send the refusal of a request whose handler deferred its answer."""
         return self._send_deferred(deferred, error_reply(deferred.request_id, code, message, field))
 
-    def _send_deferred(self, deferred: Deferred, reply: dict) -> bool:
+    def _send_deferred(self, deferred: Deferred, reply: dict | None, encoded: Encoded | None = None) -> bool:
         if self._closed:
             raise ServerClosedError("the command server is closed")
         client = self._clients.get(deferred.client_id)
@@ -394,8 +409,23 @@ class CommandServer(Endpoint):
             return False
         client.deferred = max(0, client.deferred - 1)
         client.last_active = time.perf_counter()
-        self._enqueue(client, encode_frame(reply), self._carry)
+        frame = (encode_frame(reply) if encoded is None
+                 else _encoded_reply(deferred.request_id, encoded))
+        self._enqueue(client, frame, self._carry)
+        if client.lane:  # its one stop or estop is answered
+            self._close_lane(client, self._carry)
         return not client.dead
+
+    def fileno(self) -> int:
+        """A descriptor that is readable when the server has something to accept or read
+        (its selector's), for a process that serves nothing else to block on."""
+        return self._selector.fileno()
+
+    @property
+    def has_output(self) -> bool:
+        """Whether some connection has replies still to send (a blocking waiter should come
+        back soon to write them)."""
+        return any(c.outbuf or c.closing for c in self._clients.values())
 
     def poll(self, budget_s: float) -> PollStats:
         """Accept, read, dispatch and write, never blocking, within ``budget_s``: each phase
@@ -561,7 +591,7 @@ class CommandServer(Endpoint):
         # the safety lane first (stop and estop are cheap), at least one a poll
         served = 0
         for client in clients:
-            if client.lane and not client.dead and not client.closing:
+            if client.lane and not client.dead and not client.closing and not client.deferred:
                 if served and time.perf_counter() >= deadline:
                     break
                 if client.decoder.buffered:
@@ -607,12 +637,11 @@ class CommandServer(Endpoint):
             client.partial_since = now if client.decoder.buffered else math.inf
             stats.requests += 1
             if client.lane:
-                self._enqueue(client, self._answer_lane(client, obj, stats), stats)
-                # and why nothing more is read: the connection was over the limits
-                self._enqueue(client, encode_frame(error_reply(
-                    None, "too_many_clients", f"{client.why}: this connection was served one "
-                    "stop or estop and is closed")), stats)
-                self._start_closing(client, "dropped")
+                frame = self._answer_lane(client, obj, stats)
+                if client.deferred:  # answered later (relayed to the loop): closed after it
+                    return False
+                self._enqueue(client, frame, stats)
+                self._close_lane(client, stats)
                 return False
             self._enqueue(client, self._answer(client, obj, stats), stats)
             return True
@@ -626,6 +655,13 @@ class CommandServer(Endpoint):
                     f"request (incident {incident}; the daemon's log has the details)")), stats)
                 self._start_closing(client, "dropped")
             return False
+
+    def _close_lane(self, client: _Client, stats: PollStats) -> None:
+        """A lane connection has its one answer: say why nothing more is read, and close it."""
+        self._enqueue(client, encode_frame(error_reply(
+            None, "too_many_clients", f"{client.why}: this connection was served one "
+            "stop or estop and is closed")), stats)
+        self._start_closing(client, "dropped")
 
     def _answer_lane(self, client: _Client, obj: dict, stats: PollStats) -> bytes:
         """A connection over the limits: a stop or an estop is served, anything else refused."""

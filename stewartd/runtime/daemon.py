@@ -46,14 +46,16 @@ from stewartd.runtime.assembly import Assembly
 from stewartd.runtime.loop import STATE_CODES, State
 from stewartd.runtime.loop import CommandRefused as LoopRefused
 from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected
+from stewartd.runtime.uploads import UploadSpool
 
 log = structlog.get_logger("stewartd")
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 _RELEASE_GUARD_NS = 400_000  # a release step only with this much of the period left
-_SERVE_BUDGET_S = 0.00015  # the most one cycle gives the socket (a request costs 30-250 us)
-_SERVE_SHARE = 0.25  # and at most this share of what is left of the period
+#: what the endpoints may not use of what is left of the period: the cycle's own work after
+#: them (telemetry, a release step) and the wake-up's lateness (p99 70 us here, spikes more)
+_SERVE_GUARD_S = 0.0003
 
 
 class _Timespec(ctypes.Structure):
@@ -214,35 +216,24 @@ def open_server(rig, socket_path: str) -> CommandServer:
     """The command socket with the limits and permissions of ``[daemon]``; taken before the
     board is opened (``stewartd`` start-up), it answers ``starting`` until a :class:`Daemon`
     takes it over. Raises ``ConfigError`` (an unknown user or group), ``SocketInUse``."""
+    return CommandServer(socket_path, _starting, **server_options(rig))
+
+
+def server_options(rig) -> dict:
+    """CommandServer's mode, group, permissions and connection limits from ``[daemon]``.
+    Raises ``ConfigError`` for a user or group this machine does not have."""
     from stewartd.rig.config import permitted_ids
 
     d = rig.daemon
     uids, gids = permitted_ids(rig, "daemon")
-    return CommandServer(socket_path, _starting, mode=d.socket_mode_bits, group=d.socket_group,
-                         permitted_uids=set(uids), permitted_gids=set(gids), **_limits(d))
-
-
-def _limits(d) -> dict:
-    """CommandServer's connection limits from ``[daemon]``."""
-    return {"max_clients": d.max_clients, "max_clients_per_uid": d.max_clients_per_uid,
-            "idle_timeout_s": d.idle_timeout_s, "frame_timeout_s": d.frame_timeout_s,
-            "lane_timeout_s": d.lane_timeout_s}
+    return {"mode": d.socket_mode_bits, "group": d.socket_group, "permitted_uids": set(uids),
+            "permitted_gids": set(gids), "max_clients": d.max_clients,
+            "max_clients_per_uid": d.max_clients_per_uid, "idle_timeout_s": d.idle_timeout_s,
+            "frame_timeout_s": d.frame_timeout_s, "lane_timeout_s": d.lane_timeout_s}
 
 
 def _starting(cmd, args, peer):
     raise CommandRefused("starting", "stewartd is starting; try again in a moment")
-
-
-#: uploads one connection may hold (files) and their bytes in all
-MAX_UPLOADS_PER_CLIENT = 4
-
-
-@dataclass
-class _Upload:
-    path: str
-    fd: int
-    size: int = 0
-    final: bool = False
 
 
 class Daemon:
@@ -279,8 +270,8 @@ class Daemon:
                           "reset": self._on_reset, "move": self._on_move,
                           "run": self._start_run}
         self._first = 0  # the endpoint polled first this cycle (turns, so none starves)
-        self.max_upload_bytes = d.max_upload_bytes
-        self._uploads: dict[int, dict[str, _Upload]] = {}  # client id -> name -> upload
+        #: the uploads of the clients of endpoints that do not spool their own
+        self.uploads = UploadSpool(d.max_upload_bytes)
         self._snapshots: dict[str, tuple] = {}  # read-only replies: name -> (key, encoded)
         self._commands = 0  # commands dispatched other than read-only ones
         #: releases large mappings (plans, run records) a bounded piece a cycle, in the slack
@@ -314,11 +305,9 @@ class Daemon:
     def _disconnected(self, client_id: int) -> None:
         """A connection is gone: its uploads go (removed off the loop) and its subscription."""
         self.subscriptions.pop(client_id, None)
-        uploads = self._uploads.pop(client_id, None)
-        if uploads:
-            for up in uploads.values():
-                os.close(up.fd)
-            self.loop.planner.discard([up.path for up in uploads.values()])
+        paths = self.uploads.drop(client_id)
+        if paths:
+            self.loop.planner.discard(paths)
 
     def _status(self) -> dict:
         loop = self.loop
@@ -331,36 +320,9 @@ class Daemon:
         return out
 
     def _upload(self, args, peer) -> dict:
-        """A piece of a file for a later ``run`` on this connection, kept in a spool file of the
-        daemon's own (in shared memory, beside the plans)."""
-        mine = self._uploads.setdefault(peer.client_id, {})
-        up = mine.get(args.name)
-        if up is None:
-            if len(mine) >= MAX_UPLOADS_PER_CLIENT:
-                raise CommandRefused("rejected", f"a connection may hold {MAX_UPLOADS_PER_CLIENT} "
-                                     "uploads", "args.name")
-            if args.offset != 0:
-                raise CommandRefused("bad_args", f"a new upload starts at offset 0, not {args.offset}",
-                                     "args.offset")
-            path = shm.new_path("upload", suffix=".bin")
-            fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
-            up = mine[args.name] = _Upload(path, fd)
-        if up.final:
-            raise CommandRefused("rejected", f"upload {args.name[:60]!r} is complete already",
-                                 "args.name")
-        if args.offset != up.size:
-            raise CommandRefused("bad_args", f"upload {args.name[:60]!r} continues at offset "
-                                 f"{up.size}, not {args.offset}", "args.offset")
-        total = sum(u.size for u in mine.values()) + len(args.data)
-        if total > self.max_upload_bytes:
-            raise CommandRefused("rejected", f"uploads on one connection are limited to "
-                                 f"{self.max_upload_bytes} bytes (daemon.max_upload_bytes)",
-                                 "args.data")
-        if args.data:
-            os.write(up.fd, args.data)
-            up.size += len(args.data)
-        up.final = args.final
-        return {"name": args.name, "size": up.size, "final": up.final}
+        """A piece of a file for a later ``run`` on this connection (an endpoint in this
+        process; the front-end process keeps its own clients' uploads)."""
+        return self.uploads.add(peer.client_id, args)
 
     # -- commands from the socket ------------------------------------------------------------
 
@@ -534,16 +496,15 @@ class Daemon:
         (``ProfileRecipe``); the reply comes with the plan."""
         from stewartd.runtime.planner import ProfileRecipe
 
-        mine = self._uploads.get(peer.client_id, {})
-        taken = {name: up for name, up in mine.items() if up.final}
+        endpoint = self._endpoints[peer.endpoint]
+        spooled = endpoint.spooled_uploads(peer.client_id)  # an endpoint that keeps its own
+        taken = spooled if spooled is not None else self.uploads.finished(peer.client_id)
         recipe = ProfileRecipe(args.scenario, self.rig.trajectory.ramp_s, args.duration_s,
-                               tuple(self.loop.pose_cmd.tolist()),
-                               tuple((name, up.path) for name, up in taken.items()))
+                               tuple(self.loop.pose_cmd.tolist()), taken)
         # (refused at once if the loop is not at rest; the uploads stay for another try)
         ticket = self.loop.run(recipe, redesign=True)
-        for name, up in taken.items():  # the plan has them now (and removes them)
-            os.close(up.fd)
-            del mine[name]
+        if spooled is None:  # the plan has them now (and removes them)
+            self.uploads.take(peer.client_id, [name for name, _path in taken])
         log.info("command_accepted", cmd="run", uid=peer.uid, duration_s=args.duration_s)
         run = {"name": "request", "excited_axes": {}, "duration_s": args.duration_s}
         if ticket is not None:
@@ -725,8 +686,9 @@ class Daemon:
                 next_ns += period_ns
                 now = time.monotonic_ns()
                 slack = (next_ns - now) / 1e9
-                if slack > 0.0002:  # the socket gets a share of the slack, never all of it
-                    st.serve.add(self._serve(min(_SERVE_SHARE * slack, _SERVE_BUDGET_S)))
+                # the endpoints get what is left of the period but the guard (the front-end
+                # takes a command only when it fits; a stop always)
+                st.serve.add(self._serve(max(0.0, slack - _SERVE_GUARD_S)))
                 if self.assembly.lockstep:
                     self.assembly.advance()  # the simulated rig runs in real time too
                 self._after_cycle()
@@ -757,13 +719,7 @@ class Daemon:
                 except (OSError, KeyError):
                     pass
             self.releaser.close()  # what is left, at once: the loop has stopped
-            for uploads in self._uploads.values():
-                for up in uploads.values():
-                    os.close(up.fd)
-                    try:
-                        os.unlink(up.path)
-                    except OSError:
-                        pass
+            self.uploads.close()
             for ep in self.endpoints:
                 ep.close()
             board.close()
