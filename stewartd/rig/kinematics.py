@@ -44,6 +44,10 @@ if TYPE_CHECKING:
 _MAX_STEP = np.array([0.1, 0.1, 0.1, 0.2, 0.2, 0.2])
 _INF = math.inf
 _dot = np.dot  # for the small products of the hot path: less overhead than matmul
+#: a chord step must cut the residual |r| at least this much (squared here), or J0^-1 retires
+#: (a weaker cut means J has moved on: a Newton step, which refreshes J0^-1, is cheaper than
+#: several chord steps; tools/bench_kinematics.py)
+_CHORD_CONTRACTION_SQ = 0.001**2
 _ONES3 = np.ones(3)
 _ONES3.flags.writeable = False
 
@@ -96,6 +100,10 @@ class KinematicsSolver:
             (self._fk_points[:, None, :] * self.platform_m[None, :, :]).reshape(7, 18))  # Qc
         # the last solve's final iterate (a list) and its evaluation (see _fk_legs)
         self._memo: tuple[list, tuple] | None = None
+        # the chord's inverse Jacobian (from the last Newton step) and the Newton right-hand
+        # side [r | I]
+        self._chord: np.ndarray | None = None
+        self._rhs = np.asfortranarray(np.hstack([np.zeros((6, 1)), np.eye(6)]))
 
     # -- single pose -----------------------------------------------------------------------
 
@@ -211,8 +219,12 @@ class KinematicsSolver:
         of the cycles on paper-angular) the solve is one residual; J is formed only where
         another step is needed, never at the final iterate; the linear solve is LAPACK's dgesv
         called directly (numpy's ``linalg.solve`` is the same routine behind 3 us of checks).
-        None of this changes an iterate: a stored evaluation is the one that would be
-        recomputed.
+        A warm start from that iterate takes *chord* steps first (``q -= J0^-1 r``, J0^-1 from
+        the last Newton step, which solves for it with its step in one factorisation): one
+        evaluation and one 6x6 product a step instead of J, a factorisation and an evaluation;
+        a step that does not cut ``|r|`` a thousandfold retires J0^-1 and Newton takes over. The answer
+        is the same to the tolerance (the iterates differ: a cold solve of the same lengths
+        lands within ``fk_tolerance_m`` of it).
         """
         target = np.asarray(lengths, dtype=float)
         t_l = target.tolist() if target.shape == (6,) else None
@@ -225,7 +237,8 @@ class KinematicsSolver:
         q = self.neutral_pose if guess is None else np.asarray(guess, dtype=float)
         q_l = q.tolist() if q.shape == (6,) else None
         memo = self._memo
-        if memo is not None and memo[0] == q_l:  # a pose in the memo is finite
+        memo_hit = memo is not None and memo[0] == q_l  # a pose in the memo is finite
+        if memo_hit:
             trig, M, buf, y = memo[1]  # y(q) from the last solve's final iterate
         else:
             if q_l is None or not (max(q_l) < _INF and min(q_l) > -_INF and sum(q_l) == sum(q_l)):
@@ -237,15 +250,38 @@ class KinematicsSolver:
         rr = float(r @ r)
         it = 0
         reason = ""
+        # Chord steps first, from the last solve's final iterate: q -= J0^-1 r with the
+        # inverse Jacobian kept from a recent Newton step (J changes little over a control
+        # period), one evaluation a step and no J, no factorisation. A step that does not cut
+        # |r| by _CHORD_CONTRACTION retires J0^-1, and Newton goes on from the best iterate.
+        jinv = self._chord if memo_hit else None
+        while rr > tol2 and jinv is not None and it < self.max_iterations:
+            dq = _dot(jinv, r)
+            q_new = q - dq
+            trig_new, M_new, buf_new, y_new = self._fk_legs(q_new.tolist())
+            r_new = y_new - target
+            rr_new = float(r_new @ r_new)
+            good = rr_new <= tol2 or rr_new < _CHORD_CONTRACTION_SQ * rr
+            if not good:
+                jinv = self._chord = None
+                if not rr_new < rr:  # also NaN: not taken
+                    break
+            q, r, rr, trig, M, buf, y = q_new, r_new, rr_new, trig_new, M_new, buf_new, y_new
+            it += 1
         while rr > tol2:
             if it >= self.max_iterations:
                 reason = f"no convergence in {it} iterations"
                 break
-            lu_piv_dq_info = _dgesv(self._fk_jacobian_t(trig, M, buf, y).T, r)
+            # J dq = r and J X = I in one factorisation: X is the chord's next J0^-1
+            rhs = self._rhs
+            rhs[:, 0] = r
+            lu_piv_dq_info = _dgesv(self._fk_jacobian_t(trig, M, buf, y).T, rhs)
             if lu_piv_dq_info[3] != 0:
                 reason = "the Jacobian is singular at the iterate"
                 break
-            dq = lu_piv_dq_info[2]
+            sol = lu_piv_dq_info[2]
+            self._chord = np.ascontiguousarray(sol[:, 1:])
+            dq = sol[:, 0].copy()
             if rr > 1e-6:  # only a residual above 1 mm can ask for a step near the cap
                 worst = float(np.max(np.abs(dq) / _MAX_STEP))
                 if worst > 1.0:

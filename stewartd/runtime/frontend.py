@@ -393,7 +393,10 @@ class FrontendLink(Endpoint):
             self._handle(message, stats)
         except Exception as exc:  # noqa: BLE001 (a bug of ours: logged, serving goes on)
             stats.internal_errors += 1
-            self._report(str(message[0]) if message else "-", exc, None)
+            incident = self._report(str(message[0]) if message else "-", exc, None)
+            if message and message[0] == "req":  # answered, so that the front-end's count holds
+                self._send(("err", message[1], "internal_error", f"stewartd failed on this "
+                            f"request (incident {incident}; the daemon's log has the details)", None))
 
     def _drop_client(self, front: int, stats: PollStats) -> bool:
         """A client has gone: what it sent that has not run here does not run for nobody
@@ -402,7 +405,8 @@ class FrontendLink(Endpoint):
         left = False
         for arrived, message in self._inbox:
             if message[0] == "req" and message[4][0] == front:
-                if message[2] not in _TO_REST:
+                if message[2] not in _TO_REST:  # answered all the same: the front-end counts
+                    self._send(("err", message[1], "cancelled", "the client has gone", None))
                     continue
                 left = True
             kept.append((arrived, message))
@@ -716,9 +720,10 @@ def frontend_main(sock: socket.socket, socket_path: str, options: dict, max_uplo
     link.send(("bound",))
     try:
         while True:
-            busy = server.has_output or relay._queue
+            # (a queue waits for the loop's answers, which wake this up: no need to spin)
+            busy = server.has_output
             ready, _, _ = select.select([link, server], [], [], 0.001 if busy else 0.02)
-            if link in ready or busy:
+            if link in ready:
                 try:
                     while (message := link.recv()) is not None:
                         relay.on_message(message)

@@ -226,7 +226,12 @@ class ControlLoop:
         self.dump_open = False
         self.cycles = 0
         #: board errors since start: reads and writes that failed, timeouts among them, the last
-        self.board_errors: dict = {"read": 0, "write": 0, "timeouts": 0, "last": None}
+        #: board errors: failed reads and writes (timeouts among them), late samples (within
+        #: io.late_samples_allowed: no fault), the last message
+        self.board_errors: dict = {"read": 0, "write": 0, "timeouts": 0, "late": 0, "last": None}
+        self._late = 0  # consecutive cycles without a new sample
+        self._late_allowed = rig.io.late_samples_allowed
+        self._sampled = False  # a first sample has come
         self.t_s = 0.0
         self._zero = np.zeros(6)
         self._fk_guess = self.settled.copy()
@@ -581,8 +586,17 @@ class ControlLoop:
         board = self.board
         try:
             sample_ad = board.read()
+        except BoardTimeout as err:
+            # a late sample (a real link's jitter, the pipeline filling at start): the cycle
+            # repeats its last command, up to io.late_samples_allowed cycles in a row, and
+            # for as long as the board has not sent a first sample while the loop is OFF
+            if self._late < self._late_allowed or (self.state is _OFF and not self._sampled):
+                return self._sample_late()
+            return self._board_failed("read", err)
         except BoardIOError as err:
             return self._board_failed("read", err)
+        self._late = 0
+        self._sampled = True
         self.t_s = t_s = sample_ad.time_s
         v = sample_ad.volts
         channels = self.channels
@@ -690,6 +704,19 @@ class ControlLoop:
         latched unless a worse one holds."""
         self.supervisor.record(fault)
         self._latch_unless_worse_held(fault)
+
+    def _sample_late(self) -> CycleOutput:
+        """No new sample this cycle, within the allowance: nothing is controlled with an old
+        sample; the last command goes again (it keeps the board's watchdog fed and its
+        pipeline going) and the cycle ends."""
+        self._late += 1
+        self.board_errors["late"] += 1
+        try:
+            self.board.write(self.volts, self.dump_open)
+        except BoardIOError as err:
+            self._board_failed("write", err)
+        self.cycles += 1
+        return CycleOutput(self.volts, self.dump_open)
 
     def _board_failed(self, op: str, err: BoardIOError) -> CycleOutput:
         """A board error or timeout (ros2_control's read/write error return): counted, the

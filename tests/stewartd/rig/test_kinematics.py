@@ -231,8 +231,8 @@ def test_fk_fast_path_legs_and_jacobian_match_inverse_and_jacobian(rig):
 
 def test_warm_fk_reuses_the_last_evaluation_without_changing_any_answer(motion_bed):
     # The loop's pattern: each solve warm-started from the last pose; the lengths quantised, so
-    # often unchanged. A solver that keeps its last evaluation must give exactly what a fresh
-    # solver gives for the same lengths and guess.
+    # often unchanged. A solver that keeps its last evaluation (and takes chord steps from it)
+    # must give what a fresh solver gives for the same lengths and guess, to the tolerance.
     from stewartd.rig.kinematics import KinematicsSolver
 
     warm = KinematicsSolver(motion_bed)
@@ -247,12 +247,15 @@ def test_warm_fk_reuses_the_last_evaluation_without_changing_any_answer(motion_b
         fresh = KinematicsSolver(motion_bed).solve_forward(y, guess)
         got = warm.solve_forward(y, guess)
         assert got.converged and fresh.converged
-        np.testing.assert_array_equal(got.pose, fresh.pose)
-        assert (got.iterations, got.residual_m, got.reason) == (fresh.iterations, fresh.residual_m, fresh.reason)
+        # the same answer to the tolerance (a warm solve takes chord steps, a cold one Newton's):
+        # lengths within 1e-11 m give poses within a few 1e-11 (J is well conditioned here)
+        np.testing.assert_allclose(got.pose, fresh.pose, rtol=0, atol=1e-10)
+        assert got.residual_m <= motion_bed.kinematics.fk_tolerance_m and got.reason == ""
         assert got.pose is not guess
         iterations.add(got.iterations)
         guess = got.pose
-    assert 0 in iterations and max(iterations) >= 2  # unchanged lengths and new ones
+    assert 0 in iterations and max(iterations) >= 1  # unchanged lengths and new ones
+    assert warm._chord is not None  # (the chord was in use)
     # a caller that changes the pose it was given gets an answer for the changed guess
     guess[0] += 1e-3
     got = warm.solve_forward(y, guess)

@@ -209,6 +209,10 @@ def test_commands_queued_for_a_client_that_left_never_run_for_nobody(link, cmd, 
         time.sleep(0.02)
     assert loop.count(cmd) == runs
     assert link.peers == []
+    # and the commands it took with it gave back their places: the next client is served
+    t, box = _client(lambda: call(link.path, "reset", timeout_s=20))
+    _serving(link, lambda: "result" in box or "error" in box)
+    assert box.get("result", {}).get("cmd") == "reset", box
 
 
 def test_a_killed_front_end_is_restarted_and_its_clients_forgotten(link):

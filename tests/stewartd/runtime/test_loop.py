@@ -221,6 +221,27 @@ def test_a_board_timeout_is_counted_as_one(motion_bed):
     run(loop, board, 0.1)
     assert loop.fault.code == "board_io" and "no sample within 0.50 ms" in loop.fault.message
     assert loop.board_errors["timeouts"] == loop.board_errors["read"] > 0
+    # the first late cycles were within the allowance, then the fault
+    assert loop.board_errors["late"] == motion_bed.io.late_samples_allowed
+
+
+def test_a_few_late_samples_repeat_the_last_command_and_latch_nothing(motion_bed):
+    """A real link's jitter: a sample late for fewer cycles than io.late_samples_allowed costs
+    those cycles (the last command is repeated, nothing is computed from an old sample), not
+    the platform."""
+    loop, board = engaged(motion_bed)
+    allowed = motion_bed.io.late_samples_allowed
+    board.plant.schedule(PlantFault("board_timeout", at_s=loop.t_s + 0.0101,
+                                    duration_s=(allowed - 0.5) * loop.dt_s))
+    before = loop.volts.copy()
+    sent = []
+    write = board.write
+    board.write = lambda v, dump_open=False: (sent.append(np.array(v)), write(v, dump_open))
+    run(loop, board, 0.05)
+    assert loop.fault is None and loop.state is State.ENGAGED
+    assert loop.board_errors["late"] == allowed and loop.board_errors["read"] == 0
+    assert len(sent) == 50  # a command every cycle, late ones included
+    assert before.shape == sent[0].shape
 
 
 def test_a_board_write_error_latches_board_io_and_the_loop_goes_on(motion_bed):
