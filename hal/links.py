@@ -18,7 +18,7 @@ of the line at once, so each direction needs its frame time within the period, a
 sample the controller uses is ``sample_delay_cycles`` old (one, or more where the frame and a
 USB-serial adapter's latency timer take longer than a period: an FTDI holds what it receives
 for its latency timer, 16 ms by default; set it to 1 ms, see the board docs). The SIL plant's
-``sil.sample_delay_cycles`` models the same delay, so tracking is compared at equal delay.
+``sil.ad_delay_samples`` models the same delay, so tracking is compared at equal delay.
 
 CAN (classical, 11-bit identifiers; per cycle one trigger frame from the host, the board's
 sample frames, the host's command frames): worst-case bits of a frame with ``n`` data bytes,

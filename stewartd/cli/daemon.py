@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         # the socket is served by the front-end process (it answers `starting` meanwhile)
         server = FrontendLink(args.socket, server_options(rig), rig.daemon.max_upload_bytes,
                               avoid_cpu=rig.loop.cpu)
+        configure_logging(ship=server.ship_log)  # the front-end writes the loop's events
         removed = remove_stale_files()
         if removed:
             structlog.get_logger("stewartd").info("stale_files_removed", files=removed)

@@ -127,5 +127,10 @@ class Endpoint(ABC):
         ``None``: the daemon keeps this endpoint's uploads."""
         return None
 
+    def spooled_scenario(self, client_id: int) -> str | None:
+        """The spool file holding the scenario text of the ``run`` being dispatched, from an
+        endpoint that spools it (the front-end process); ``None``: the text is in the request."""
+        return None
+
     @abstractmethod
     def close(self) -> None: ...

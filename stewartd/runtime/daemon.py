@@ -494,12 +494,14 @@ class Daemon:
         scenario text is parsed and checked, the profile built (from this connection's finished
         uploads for a CSV) and planned, and a robust law designed for it, where plans are made
         (``ProfileRecipe``); the reply comes with the plan."""
-        from stewartd.runtime.planner import ProfileRecipe
+        from stewartd.runtime.planner import ProfileRecipe, SpooledText
 
         endpoint = self._endpoints[peer.endpoint]
         spooled = endpoint.spooled_uploads(peer.client_id)  # an endpoint that keeps its own
         taken = spooled if spooled is not None else self.uploads.finished(peer.client_id)
-        recipe = ProfileRecipe(args.scenario, self.rig.trajectory.ramp_s, args.duration_s,
+        text_file = endpoint.spooled_scenario(peer.client_id)
+        recipe = ProfileRecipe(args.scenario if text_file is None else SpooledText(text_file),
+                               self.rig.trajectory.ramp_s, args.duration_s,
                                tuple(self.loop.pose_cmd.tolist()), taken)
         # (refused at once if the loop is not at rest; the uploads stay for another try)
         ticket = self.loop.run(recipe, redesign=True)

@@ -11,7 +11,10 @@ parsing, connections per uid, idle and frame timeouts, the safety lane, permissi
 
 - answers ``status``, ``faults`` and ``stats`` from the loop's latest snapshot of each (at most
   ``SNAPSHOT_MAX_AGE_S`` old, and never older than the last command the loop answered); when
-  it has none fresh it asks the loop once and answers everyone waiting with it;
+  it has none fresh it asks the loop once and answers everyone waiting with it (a snapshot
+  costs the loop 150-250 us with cold caches: at most one of each kind every 50 ms);
+- writes the loop's log events (``configure_logging(ship=FrontendLink.ship_log)``: rendering
+  and writing one costs the loop 200-350 us cold);
 - keeps the clients' ``upload``\\s (:class:`~stewartd.runtime.uploads.UploadSpool`), handing the
   finished ones over with the ``run`` that names them;
 - hands the loop only validated, permitted commands, a bounded number at a time
@@ -58,7 +61,7 @@ from stewartd.interfaces.messages import COMMANDS, CommandRefused, Encoded
 log = structlog.get_logger("stewartd")
 
 #: a read-only reply is answered from a snapshot at most this old
-SNAPSHOT_MAX_AGE_S = 0.010
+SNAPSHOT_MAX_AGE_S = 0.050
 #: commands handed to the loop and not yet taken by it (stop and estop do not count)
 MAX_IN_FLIGHT = 2
 #: commands waiting in the front-end for the loop; past it a command is refused with ``busy``
@@ -196,6 +199,8 @@ class FrontendLink(Endpoint):
         self._spooled: tuple[int, tuple] | None = None
         self._inbox: deque = deque()  # (time received, message) waiting for room in a cycle
         self._cost: dict[str, float] = {}  # what each command cost the loop (decaying max)
+        #: what the loop has run, by command (and ``want``: snapshots built)
+        self.counts: dict[str, int] = {}
         self._incidents = 0
         self._closed = False
         self._next_restart = 0.0
@@ -311,6 +316,10 @@ class FrontendLink(Endpoint):
         s = self._spooled
         return s[1] if s is not None and s[0] == client_id else ()
 
+    def spooled_scenario(self, client_id: int) -> str | None:
+        s = self._spooled
+        return s[2] if s is not None and s[0] == client_id else None
+
     def _send(self, message) -> bool:
         return self._link is not None and self._link.send(message)
 
@@ -365,6 +374,7 @@ class FrontendLink(Endpoint):
             if kind == "req" and COMMANDS[message[2]].safety:
                 self._cancel_moves(message[2], stats)
                 self._guarded(message, stats)
+                self.counts[message[2]] = self.counts.get(message[2], 0) + 1
             elif kind in ("bound", "setup_error"):
                 self._guarded(message, stats)
             elif kind == "gone":  # its commands still here go (but a park), then the client
@@ -385,6 +395,7 @@ class FrontendLink(Endpoint):
             self._guarded(message, stats)
             took = clock() - now
             self._cost[name] = max(took, 0.9 * self._cost.get(name, 0.0) + 0.1 * took)
+            self.counts[name] = self.counts.get(name, 0) + 1
         stats.elapsed_s = clock() - start
         return stats
 
@@ -407,6 +418,8 @@ class FrontendLink(Endpoint):
             if message[0] == "req" and message[4][0] == front:
                 if message[2] not in _TO_REST:  # answered all the same: the front-end counts
                     self._send(("err", message[1], "cancelled", "the client has gone", None))
+                    log.info("command_abandoned", cmd=message[2],
+                             reason="the client left before the loop ran it")
                     continue
                 left = True
             kept.append((arrived, message))
@@ -428,6 +441,16 @@ class FrontendLink(Endpoint):
         self._inbox.clear()  # in place: poll holds it
         self._inbox.extend(kept)
 
+    def ship_log(self, event_dict: dict) -> bool:
+        """A log event of the loop's, written by the front-end (``configure_logging(ship=)``);
+        False when it cannot take it (gone, full, a value msgpack cannot carry)."""
+        if self._link is None or not self.serving:
+            return False
+        try:
+            return self._link.send(("log", event_dict))
+        except (TypeError, ValueError):
+            return False
+
     @property
     def costs_us(self) -> dict[str, float]:
         """What each command last cost the loop (the decaying maximum the admission uses), us."""
@@ -437,7 +460,8 @@ class FrontendLink(Endpoint):
         if self._closed:
             return
         self._closed = True
-        log.info("frontend_closed", restarts=self.restarts, costs_us=self.costs_us)
+        log.info("frontend_closed", restarts=self.restarts, costs_us=self.costs_us,
+                 counts=dict(sorted(self.counts.items())))
         self._kill()
 
     # -- messages ------------------------------------------------------------------------------
@@ -496,7 +520,7 @@ class FrontendLink(Endpoint):
                 self._forget(cid)
 
     def _request(self, message, stats: PollStats) -> None:
-        _, key, cmd, args, peer_t, permitted, uploads = message
+        _, key, cmd, args, peer_t, permitted, uploads, scenario_file = message
         stats.requests += 1
         peer = self._peer(peer_t, permitted)
         if self._handler is None:
@@ -504,7 +528,7 @@ class FrontendLink(Endpoint):
             return
         model = COMMANDS[cmd]
         args = model.model_construct(**args)  # validated by the front-end
-        self._spooled = (peer.client_id, tuple(tuple(u) for u in uploads or ()))
+        self._spooled = (peer.client_id, tuple(tuple(u) for u in uploads or ()), scenario_file)
         try:
             result = self._handler(cmd, args, peer)
         except CommandRefused as err:
@@ -535,6 +559,29 @@ class FrontendLink(Endpoint):
 # The front-end's side
 
 
+#: a run's scenario longer than this (a TOML's text, not a built-in's name) goes as a file
+_SPOOL_SCENARIO_BYTES = 256
+
+
+def _spool_text(text: str) -> str:
+    from stewartd.runtime import shm
+
+    path = shm.new_path("upload", suffix=".bin")
+    fd = os.open(path, os.O_WRONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    try:
+        os.write(fd, text.encode())
+    finally:
+        os.close(fd)
+    return path
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
 class Relay:
     """The front-end's handler for the ``CommandServer`` and its half of the link."""
 
@@ -553,6 +600,7 @@ class Relay:
         self._waiting: dict[str, list[Deferred]] = {}
         self._epoch = 0  # the loop's answers to commands so far: a snapshot before is stale
         self._known: set[int] = set()  # clients the loop has heard of
+        self._scenario_files: dict[int, str] = {}  # a run's spooled text until the loop answers
 
     # -- from clients (the server's handler) -----------------------------------------------------
 
@@ -578,9 +626,17 @@ class Relay:
                                  "try again in a moment")
         key = next(self._keys)
         uploads = self.spool.finished(peer.client_id) if cmd == "run" else None
-        message = ("req", key, cmd, args.model_dump(), (peer.client_id, peer.pid, peer.uid,
+        dumped = args.model_dump()
+        scenario_file = None
+        if cmd == "run" and len(args.scenario) > _SPOOL_SCENARIO_BYTES:
+            # the text goes to the planner as a file: the loop hands over a path, not 48 KB
+            scenario_file = _spool_text(args.scenario)
+            dumped["scenario"] = ""
+        message = ("req", key, cmd, dumped, (peer.client_id, peer.pid, peer.uid,
                    peer.gid, sorted(peer.groups)), self.server.is_permitted(peer),
-                   None if uploads is None else [list(u) for u in uploads])
+                   None if uploads is None else [list(u) for u in uploads], scenario_file)
+        if scenario_file is not None:
+            self._scenario_files[key] = scenario_file
         d = Deferred(key)
         self._known.add(peer.client_id)
         if model.safety:  # at once, ahead of anything queued, which it cancels if it moves
@@ -601,6 +657,8 @@ class Relay:
         for key, message in self._queue:
             if key is not None and COMMANDS[message[2]].moves:
                 d = self._pending.pop(key)[0]
+                if key in self._scenario_files:
+                    _unlink(self._scenario_files.pop(key))
                 self.server.fail(d, "cancelled", f"cancelled: a {safety_cmd} came before the "
                                  f"loop could run this {message[2]}")
             else:
@@ -611,15 +669,17 @@ class Relay:
         """A connection has closed: its uploads go, its queued commands too, and the loop is
         told if it knows it."""
         for path in self.spool.drop(client_id):
-            try:
-                os.unlink(path)
-            except OSError:
-                pass
+            _unlink(path)
         if self._queue:  # (not run for nobody; a park, which brings it to rest, is)
             kept = deque()
             for key, message in self._queue:
                 if key is not None and message[4][0] == client_id and message[2] not in _TO_REST:
                     self._pending.pop(key, None)
+                    structlog.get_logger("stewartd.frontend").info(
+                        "command_abandoned", cmd=message[2],
+                        reason="the client left before the loop took it")
+                    if key in self._scenario_files:
+                        _unlink(self._scenario_files.pop(key))
                 else:
                     kept.append((key, message))
             self._queue = kept
@@ -662,6 +722,9 @@ class Relay:
             if uploads and kind != "err":  # the run took them: the planner removes them
                 self.spool.take(client, [name for name, _ in uploads])
                 self._pending[key] = (d, cmd, client, None, False)
+            text_file = self._scenario_files.pop(key, None)
+            if text_file is not None and kind == "err":  # refused: the planner never saw it
+                _unlink(text_file)
             if kind == "deferred":
                 return
             del self._pending[key]
@@ -682,6 +745,10 @@ class Relay:
             server.mark_busy(message[1], message[2])
         elif kind == "ready":
             self.ready = True
+        elif kind == "log":
+            from stewartd.runtime.logs import write_shipped
+
+            write_shipped(message[1])
 
 
 def frontend_main(sock: socket.socket, socket_path: str, options: dict, max_upload_bytes: int,

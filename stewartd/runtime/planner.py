@@ -91,7 +91,8 @@ class ProfileRecipe:
     a scenario written for another rig is refused (``scenario.check_rig``). The spool files are removed once
     read (here, off the loop: a file of megabytes takes a while to free)."""
 
-    scenario: object  # str (a run request) or a parsed Scenario (stewartctl sim, tests)
+    scenario: object  # str (a run request), SpooledText (one the front-end spooled), or a
+    #                   parsed Scenario (stewartctl sim, tests)
     ramp_s: float
     duration_s: float | None
     start_pose: tuple
@@ -104,13 +105,13 @@ class ProfileRecipe:
         from stewartd.control.trajectory import TrajectoryError
         from stewartd.studies.scenario import ScenarioError, check_rig, scenario_from_request
 
+        text = self.scenario.read() if isinstance(self.scenario, SpooledText) else self.scenario
         try:
-            sc = (scenario_from_request(self.scenario) if isinstance(self.scenario, str)
-                  else self.scenario)
+            sc = scenario_from_request(text) if isinstance(text, str) else text
             check_rig(sc, rig)
             duration = sc.duration_s if self.duration_s is None else self.duration_s
             files = dict(self.uploads)
-            if isinstance(self.scenario, str) and sc.profile.csv is not None:
+            if isinstance(text, str) and sc.profile.csv is not None:
                 if sc.profile.csv not in files:
                     raise ScenarioError(
                         f"{sc.source}: profile.csv: {sc.profile.csv[:80]!r} was not uploaded with "
@@ -130,6 +131,28 @@ class ProfileRecipe:
                 except OSError:
                     pass
         return profile, {"name": sc.name, "excited_axes": sc.excited_axes(), "duration_s": duration}
+
+
+@dataclass(frozen=True)
+class SpooledText:
+    """A ``run`` request's scenario text in a spool file of the front-end process's (so that
+    the loop hands the planner a path, not 48 KB to pickle): read, bounded, and removed where
+    the plan is made."""
+
+    path: str
+
+    def read(self) -> str:
+        from stewartd.interfaces.messages import MAX_SCENARIO_BYTES
+
+        try:
+            with open(self.path, "rb") as f:
+                data = f.read(MAX_SCENARIO_BYTES + 1)
+        finally:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        return data[:MAX_SCENARIO_BYTES].decode("utf-8", "replace")
 
 
 @dataclass(frozen=True)
