@@ -45,9 +45,13 @@ def one_run(config: str, sock: str, backend_args: list[str], clock: str, duratio
                                sock, "--clock", clock, *backend_args], cwd=REPO, env=env,
                               stderr=subprocess.DEVNULL)
     try:
-        ctl(sock, "wait", "STANDBY", "--timeout", "120")
-        ctl(sock, "engage")
-        ctl(sock, "wait", "ENGAGED", "--timeout", "120")
+        try:
+            ctl(sock, "wait", "STANDBY", "--timeout", "120")
+            ctl(sock, "engage")
+            ctl(sock, "wait", "ENGAGED", "--timeout", "120")
+        except subprocess.CalledProcessError as err:
+            raise SystemExit(f"serial_tracking: {' '.join(err.cmd[3:])} failed: {err.stderr.strip()}"
+                             f"; status: {status(sock).get('faults')}") from None
         ctl(sock, "stats", "--reset")
         ctl(sock, "run", "paper-angular", "--duration", str(duration), timeout=duration * 4 + 120)
         deadline = time.monotonic() + 60

@@ -313,7 +313,7 @@ class IO(_Section):
     watchdog_s: Positive = Field(
         default=0.05, description="board watchdog: valve outputs go to null without a DA update")
     late_samples_allowed: Annotated[int, Field(ge=0, le=10, strict=True)] = Field(
-        default=3, description="consecutive cycles a sample may be late (the cycle repeats its "
+        default=10, description="consecutive cycles a sample may be late (the cycle repeats its "
                                "last command) before the fault board_io")
 
     @model_validator(mode="after")

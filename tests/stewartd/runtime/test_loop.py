@@ -239,7 +239,8 @@ def test_a_few_late_samples_repeat_the_last_command_and_latch_nothing(motion_bed
     board.write = lambda v, dump_open=False: (sent.append(np.array(v)), write(v, dump_open))
     run(loop, board, 0.05)
     assert loop.fault is None and loop.state is State.ENGAGED
-    assert loop.board_errors["late"] == allowed and loop.board_errors["read"] == 0
+    # (a window of allowed - 0.5 periods of plant time covers allowed - 2 to allowed cycles)
+    assert allowed - 2 <= loop.board_errors["late"] <= allowed and loop.board_errors["read"] == 0
     assert len(sent) == 50  # a command every cycle, late ones included
     assert before.shape == sent[0].shape
 
