@@ -26,11 +26,11 @@ The loop sees :class:`FrontendLink`, an :class:`~stewartd.interfaces.endpoint.En
 other: a ``poll`` of it is one ``recv`` when nothing is waiting. The link is a ``SOCK_SEQPACKET``
 socket pair; a message is a msgpack array, split into datagrams of at most ``LINK_CHUNK_BYTES``
 (the first byte of each says whether more follow). Front-end to loop: ``("req", key, cmd, args,
-peer, permitted, uploads)``, ``("want", name)``, ``("gone", client)``, and at start ``("bound",)``
+peer, permitted, uploads, scenario_file)``, ``("want", name)``, ``("gone", client)``, and at start ``("bound",)``
 or ``("setup_error", kind, message)``. Loop to front-end: ``("ready",)``, ``("ok", key,
 result)``, ``("enc", key, payload)``, ``("err", key, code, message, field)``, ``("deferred",
 key)`` (taken, answered later), ``("snap", name, payload)``, ``("push", client, payload)``,
-``("busy", client, flag)``.
+``("busy", client, flag)``, ``("log", event)`` (one of the loop's log events, written here).
 
 If the front-end process dies, the loop goes on (whatever it was doing: a host that streamed
 setpoints times out as it would on a lost connection), logs ``frontend_lost`` and starts another
