@@ -181,3 +181,30 @@ def test_stewartd_drives_the_emulated_board_over_the_serial_link(tmp_path):
                 daemon.kill()
         emu.terminate()
         emu.wait(10)
+
+
+def test_stewartd_refuses_a_board_of_another_layout_before_anything_moves(tmp_path):
+    """The board answers its hello with 20 AD channels; the rig file says 21 (an aux channel):
+    stewartd does not start, and says what came and what it expected, in one line."""
+    link = str(tmp_path / "ttyEMU")
+    text = (REPO / "config/prototype.toml").read_text()
+    rig_file = tmp_path / "aux.toml"
+    rig_file.write_text(text.replace('"supply", "return"]', '"supply", "return", "aux_temp"]', 1))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    emu = subprocess.Popen([sys.executable, str(REPO / "tools/board-emulator"), "--config",
+                            "config/prototype.toml", "--link", link], cwd=REPO, env=env,
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        assert "board-emulator:" in emu.stdout.readline()
+        p = subprocess.run([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(rig_file),
+                            "--backend", "serial", "--device", link, "--socket",
+                            str(tmp_path / "s.sock")], cwd=REPO, env=env, capture_output=True,
+                           text=True, timeout=120)
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    assert p.returncode == 1
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("stewartd: cannot start:"), p.stderr[-2000:]
+    assert "20 AD channels" in last and "expected" in last and "io.ad_channels" in last, last
+    assert "Traceback" not in p.stderr
