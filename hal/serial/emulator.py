@@ -104,6 +104,9 @@ class BoardEmulator:
         self._line_free_t = 0.0  # when the board-to-host line has sent what it was given
         self.samples = self.commands = self.hellos = 0
         self.unplugged = False
+        #: (last command, valves nulled) board times of each watchdog trip
+        self.watchdog_events: list[tuple[float, float]] = []
+        self.on_watchdog = None  # called with the same two times
 
     # -- timing of the wire ----------------------------------------------------------------
 
@@ -179,6 +182,9 @@ class BoardEmulator:
                         and plant_t - self._last_command_t > self.watchdog_s):
                     self._watchdog = True
                     self._valves = np.zeros(6)
+                    self.watchdog_events.append((self._last_command_t, plant_t))
+                    if self.on_watchdog is not None:
+                        self.on_watchdog(self._last_command_t, plant_t)
                 self.plant.step(self._valves, self.period_s, dump_open=self._dump)
                 plant_t += self.period_s
             while self._events and self._events[0][0] <= now:

@@ -129,7 +129,8 @@ def test_fault_syntax():
 def test_stewartd_drives_the_emulated_board_over_the_serial_link(tmp_path):
     """The whole chain as on a rig: stewartd --backend serial on the realtime clock, its board a
     separate emulator process behind a pseudo-terminal paced at 921 600 baud with a 1 ms USB
-    latency timer: engage (the prototype rig's 10 s rise), a move, park; no fault."""
+    latency timer: engage (the prototype rig's 10 s rise), a move; no fault. Then the daemon is
+    killed with SIGKILL, engaged: the board's own watchdog nulls the valves."""
     link = str(tmp_path / "ttyEMU")
     sock = str(tmp_path / "s.sock")
     env = {**os.environ, "PYTHONPATH": str(REPO)}
@@ -171,7 +172,14 @@ def test_stewartd_drives_the_emulated_board_over_the_serial_link(tmp_path):
             assert abs(st["pose"][2] - 0.02) < 0.002, st["pose"]
             links = st["board_errors"]["link"]
             assert links["crc"] == 0 and links["framing"] == 0, links
-            c.request("park", timeout_s=30)
+        # the daemon dies engaged (SIGKILL: no parking, no last command): the board's own
+        # watchdog nulls the valves within io.watchdog_s (50 ms) and a control period
+        daemon.kill()
+        daemon.wait(10)
+        line = emu.stdout.readline()
+        assert "watchdog: valves nulled" in line, line
+        took_ms = float(line.split("(")[1].split(" ms")[0])
+        assert 50.0 <= took_ms <= 52.0, line
     finally:
         if daemon is not None:
             daemon.terminate()
