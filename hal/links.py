@@ -27,10 +27,11 @@ bit stuffing included, and the 3-bit interframe space::
     bits(n) = 44 + 8 n + floor((34 + 8 n - 1) / 4) + 3
 
 (Davis, Burns, Bril, Lukkien 2007, eq. 2, plus the interframe space). The host sends the
-trigger of the next cycle with its commands; the board's samples follow the trigger. Layout:
-trigger 1 byte
-(the 8-bit cycle counter); samples five 12-bit channels and a 4-bit sequence in 8 bytes; commands
-valves 1-5 with a 4-bit sequence and 4 flag bits in 8 bytes, valve 6 with its sequence in 3.
+trigger of the next cycle with its commands; the board's samples follow the trigger. Layout
+(``hal.can.protocol``, and its DBC file ``docs/stewartd-board.dbc``): trigger 1 byte (the
+8-bit cycle counter); samples five 12-bit channels and a 4-bit sequence in 8 bytes (a last
+partial frame in as many bytes as its bits need); commands valves 1-5 with a 4-bit sequence in
+8 bytes, valve 6 with its sequence and 4 flag bits in 3.
 CAN FD is not supported in this version (one FD frame would carry all 20 channels).
 """
 
@@ -39,6 +40,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from hal.can import protocol as can_protocol
 from hal.serial import protocol as serial_protocol
 from hal.serial.protocol import codes_bytes
 
@@ -49,7 +51,7 @@ SERIAL_CRC_BYTES = serial_protocol.CRC_BYTES
 SERIAL_BITS_PER_BYTE = 10  # start, eight data bits, stop
 VALVES = 6
 CODE_BITS = 12
-CAN_CHANNELS_PER_FRAME = 5  # 5 x 12 bits + a 4-bit sequence = 8 bytes
+CAN_CHANNELS_PER_FRAME = can_protocol.CHANNELS_PER_FRAME  # 5 x 12 bits + a 4-bit sequence = 8 bytes
 #: above this bus load, lower-priority traffic and retransmissions have no room left
 CAN_LOAD_LIMIT = 0.7
 #: the oldest sample a controller may use: one cycle of the pipelined exchange, one of an adapter
@@ -84,7 +86,7 @@ def can_frame_bits(data_bytes: int) -> int:
 def can_cycle_frames(channels: int) -> list[int]:
     """Data bytes of each frame of one cycle: trigger, samples, commands."""
     full, rest = divmod(channels, CAN_CHANNELS_PER_FRAME)
-    samples = [8] * full + ([packed_bytes(rest) + 1] if rest else [])
+    samples = [8] * full + ([can_protocol.sample_bytes(rest)] if rest else [])
     return [1, *samples, 8, 3]
 
 

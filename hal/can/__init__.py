@@ -1,0 +1,1 @@
+"""The CAN DAQ board: its protocol (``protocol``) and DBC file; the driver is next."""
