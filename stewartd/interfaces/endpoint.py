@@ -121,15 +121,11 @@ class Endpoint(ABC):
     def fail(self, deferred: Deferred, code: str, message: str, field: str | None = None) -> bool:
         """The refusal of a deferred request."""
 
-    def spooled_uploads(self, client_id: int) -> tuple[tuple[str, str], ...] | None:
-        """The finished uploads ``(name, path)`` that come with the ``run`` being dispatched
-        from an endpoint that keeps its clients' uploads itself (the front-end process);
-        ``None``: the daemon keeps this endpoint's uploads."""
-        return None
-
-    def spooled_scenario(self, client_id: int) -> str | None:
-        """The spool file holding the scenario text of the ``run`` being dispatched, from an
-        endpoint that spools it (the front-end process); ``None``: the text is in the request."""
+    def spooled_run(self, client_id: int) -> tuple[tuple[tuple[str, str], ...], str | None] | None:
+        """What an endpoint that keeps its clients' files itself (the front-end process) hands
+        over with the ``run`` being dispatched: the finished uploads ``(name, path)`` and the
+        spool file holding the scenario text (``None``: the text is in the request). ``None``:
+        the daemon keeps this endpoint's uploads, and the text is in the request."""
         return None
 
     @abstractmethod

@@ -369,39 +369,37 @@ class CommandServer(Endpoint):
         the next poll's writes. Returns False when the client is gone (a subscription can then be
         dropped); a client whose output overflows is dropped here too. A value msgpack cannot
         carry raises ``TypeError`` (the caller's bug, not the client's)."""
-        if self._closed:
-            raise ServerClosedError("the command server is closed")
         if "id" in obj:
             raise ValueError("a pushed message must not carry 'id' (that marks a reply)")
-        client = self._clients.get(client_id)
-        if client is None or client.closing:
-            return False
-        self._enqueue(client, encode_frame(obj), self._carry)
-        return not client.dead
+        return self._push(client_id, lambda: encode_frame(obj))
 
     def push_payload(self, client_id: int, payload: bytes) -> bool:
         """:meth:`push` of a message encoded already (msgpack of a map without ``"id"``: the
         loop's telemetry, relayed by the front-end process)."""
+        return self._push(client_id, lambda: frame_bytes(payload))
+
+    def _push(self, client_id: int, make_frame) -> bool:
         if self._closed:
             raise ServerClosedError("the command server is closed")
         client = self._clients.get(client_id)
         if client is None or client.closing:
             return False
-        self._enqueue(client, frame_bytes(payload), self._carry)
+        self._enqueue(client, make_frame(), self._carry)
         return not client.dead
 
     def complete(self, deferred: Deferred, result: Mapping | Encoded) -> bool:
         """Send the reply a handler deferred (a map, or one already encoded); False when its
         client has gone."""
         if isinstance(result, Encoded):
-            return self._send_deferred(deferred, None, result)
-        return self._send_deferred(deferred, ok_reply(deferred.request_id, result))
+            return self._send_deferred(deferred, lambda: _encoded_reply(deferred.request_id, result))
+        return self._send_deferred(deferred, lambda: encode_frame(ok_reply(deferred.request_id, result)))
 
     def fail(self, deferred: Deferred, code: str, message: str, field: str | None = None) -> bool:
         """Send the refusal of a request whose handler deferred its answer."""
-        return self._send_deferred(deferred, error_reply(deferred.request_id, code, message, field))
+        return self._send_deferred(deferred, lambda: encode_frame(
+            error_reply(deferred.request_id, code, message, field)))
 
-    def _send_deferred(self, deferred: Deferred, reply: dict | None, encoded: Encoded | None = None) -> bool:
+    def _send_deferred(self, deferred: Deferred, make_frame) -> bool:
         if self._closed:
             raise ServerClosedError("the command server is closed")
         client = self._clients.get(deferred.client_id)
@@ -409,9 +407,7 @@ class CommandServer(Endpoint):
             return False
         client.deferred = max(0, client.deferred - 1)
         client.last_active = time.perf_counter()
-        frame = (encode_frame(reply) if encoded is None
-                 else _encoded_reply(deferred.request_id, encoded))
-        self._enqueue(client, frame, self._carry)
+        self._enqueue(client, make_frame(), self._carry)
         if client.lane:  # its one stop or estop is answered
             self._close_lane(client, self._carry)
         return not client.dead

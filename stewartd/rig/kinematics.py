@@ -46,7 +46,7 @@ _INF = math.inf
 _dot = np.dot  # for the small products of the hot path: less overhead than matmul
 #: a chord step must cut the residual |r| at least this much (squared here), or J0^-1 retires
 #: (a weaker cut means J has moved on: a Newton step, which refreshes J0^-1, is cheaper than
-#: several chord steps; tools/bench_kinematics.py)
+#: several chord steps; measured on a quantised paper-angular-like path, README)
 _CHORD_CONTRACTION_SQ = 0.001**2
 _ONES3 = np.ones(3)
 _ONES3.flags.writeable = False
@@ -253,7 +253,7 @@ class KinematicsSolver:
         # Chord steps first, from the last solve's final iterate: q -= J0^-1 r with the
         # inverse Jacobian kept from a recent Newton step (J changes little over a control
         # period), one evaluation a step and no J, no factorisation. A step that does not cut
-        # |r| by _CHORD_CONTRACTION retires J0^-1, and Newton goes on from the best iterate.
+        # |r| by _CHORD_CONTRACTION_SQ's root retires J0^-1; Newton goes on from the best iterate.
         jinv = self._chord if memo_hit else None
         while rr > tol2 and jinv is not None and it < self.max_iterations:
             dq = _dot(jinv, r)

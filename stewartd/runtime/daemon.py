@@ -496,10 +496,11 @@ class Daemon:
         (``ProfileRecipe``); the reply comes with the plan."""
         from stewartd.runtime.planner import ProfileRecipe, SpooledText
 
-        endpoint = self._endpoints[peer.endpoint]
-        spooled = endpoint.spooled_uploads(peer.client_id)  # an endpoint that keeps its own
-        taken = spooled if spooled is not None else self.uploads.finished(peer.client_id)
-        text_file = endpoint.spooled_scenario(peer.client_id)
+        spooled = self._endpoints[peer.endpoint].spooled_run(peer.client_id)
+        if spooled is None:  # this daemon keeps the connection's uploads
+            taken, text_file = self.uploads.finished(peer.client_id), None
+        else:  # the endpoint keeps them (and maybe the text) in its own spool files
+            taken, text_file = spooled
         recipe = ProfileRecipe(args.scenario if text_file is None else SpooledText(text_file),
                                self.rig.trajectory.ramp_s, args.duration_s,
                                tuple(self.loop.pose_cmd.tolist()), taken)

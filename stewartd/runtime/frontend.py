@@ -49,6 +49,7 @@ import socket
 import time
 from collections import deque
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import msgpack
 import structlog
@@ -81,6 +82,7 @@ RESTART_EVERY_S = 5.0
 #: pydantic and msgpack: a second or two on a slow machine)
 START_TIMEOUT_S = 60.0
 _READ_ONLY = frozenset(("status", "faults", "stats"))
+_READ_ONLY_ARGS = {name: COMMANDS[name]() for name in _READ_ONLY}  # what a snapshot is built for
 #: commands of a client that has gone that still run: they bring the platform to rest
 _TO_REST = frozenset(("park", "stop", "estop"))
 _MORE, _LAST = b"\x01", b"\x00"
@@ -107,38 +109,64 @@ class _Link:
             except OSError:
                 pass
         self._buf = bytearray(LINK_CHUNK_BYTES + 1)
+        self._view = memoryview(self._buf)
         self._parts: list[bytes] = []
         self._size = 0
+        self._out: deque[bytes] = deque()  # the rest of a message the socket took only part of
         self.closed = False
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
     def send(self, message) -> bool:
-        """Send one message; False when the link is full or gone (nothing half-sent: a full
-        link is one whose reader is wedged)."""
+        """Send one message; False when none of it could go (the link full or gone: a full
+        link is one whose reader is wedged). A message split in datagrams is never left half
+        sent: what the socket does not take now goes first with the next send or flush."""
         data = _pack(message)
-        if len(data) > LINK_MAX_BYTES:
+        if len(data) > LINK_MAX_BYTES or not self.flush():
             return False
-        try:
-            if len(data) <= LINK_CHUNK_BYTES:
-                self.sock.send(_LAST + data)
+        n = len(data)
+        for i in range(0, n, LINK_CHUNK_BYTES):
+            piece = (_MORE if i + LINK_CHUNK_BYTES < n else _LAST) + data[i:i + LINK_CHUNK_BYTES]
+            try:
+                self.sock.send(piece)
+            except (BlockingIOError, InterruptedError):
+                if i == 0:
+                    return False
+                self._out.append(piece)
+                self._out.extend((_MORE if j + LINK_CHUNK_BYTES < n else _LAST)
+                                 + data[j:j + LINK_CHUNK_BYTES]
+                                 for j in range(i + LINK_CHUNK_BYTES, n, LINK_CHUNK_BYTES))
                 return True
-            pieces = range(0, len(data), LINK_CHUNK_BYTES)
-            for i in pieces:
-                more = i + LINK_CHUNK_BYTES < len(data)
-                self.sock.send((_MORE if more else _LAST) + data[i:i + LINK_CHUNK_BYTES])
-            return True
-        except (BlockingIOError, InterruptedError):
-            return False
-        except OSError:
-            self.closed = True
-            return False
+            except OSError:
+                self.closed = True
+                return False
+        return True
+
+    @property
+    def has_output(self) -> bool:
+        """Part of a split message is still to go (a waiter should come back soon)."""
+        return bool(self._out)
+
+    def flush(self) -> bool:
+        """Send what is left of a split message; whether nothing is left."""
+        out = self._out
+        while out:
+            try:
+                self.sock.send(out[0])
+            except (BlockingIOError, InterruptedError):
+                return False
+            except OSError:
+                self.closed = True
+                out.clear()
+                return False
+            out.popleft()
+        return True
 
     def recv(self):
         """The next whole message, or None when none is waiting; raises EOFError when the other
         end has gone."""
-        view = memoryview(self._buf)
+        view = self._view
         while True:
             try:
                 n = self.sock.recv_into(self._buf)
@@ -205,7 +233,6 @@ class FrontendLink(Endpoint):
         self._closed = False
         self._next_restart = 0.0
         self.restarts = 0
-        self.lost: str | None = None  # why the last front-end was lost (logged once)
         self._proc = None
         self._link: _Link | None = None
         self._spawn()
@@ -271,13 +298,10 @@ class FrontendLink(Endpoint):
 
     def _lose(self, reason: str) -> None:
         """The front-end process is gone: its clients are gone for the loop too."""
-        self.lost = reason
         log.error("frontend_lost", reason=reason, clients=len(self._peers),
                   effect="the socket is down until the front-end is restarted")
         for cid in list(self._peers):
             self._forget(cid)
-        self._to_loop.clear()
-        self._to_front.clear()
         self._kill()
         self._link = None
 
@@ -312,13 +336,9 @@ class FrontendLink(Endpoint):
     def is_permitted(self, peer: Peer) -> bool:
         return self._permitted.get(peer.client_id, False)
 
-    def spooled_uploads(self, client_id: int) -> tuple[tuple[str, str], ...] | None:
-        s = self._spooled
-        return s[1] if s is not None and s[0] == client_id else ()
-
-    def spooled_scenario(self, client_id: int) -> str | None:
-        s = self._spooled
-        return s[2] if s is not None and s[0] == client_id else None
+    def spooled_run(self, client_id: int) -> tuple[tuple[tuple[str, str], ...], str | None]:
+        s = self._spooled  # (client, uploads, scenario file) of the request being dispatched
+        return (s[1], s[2]) if s is not None and s[0] == client_id else ((), None)
 
     def _send(self, message) -> bool:
         return self._link is not None and self._link.send(message)
@@ -360,6 +380,7 @@ class FrontendLink(Endpoint):
             self._restart()
             stats.elapsed_s = clock() - start
             return stats
+        self._link.flush()
         inbox = self._inbox
         for _ in range(_RECV_PER_POLL):
             try:
@@ -409,37 +430,39 @@ class FrontendLink(Endpoint):
                 self._send(("err", message[1], "internal_error", f"stewartd failed on this "
                             f"request (incident {incident}; the daemon's log has the details)", None))
 
+    def _withdraw(self, drop, why) -> None:
+        """Refuse (``cancelled``, ``why(message)``) the waiting requests ``drop(message)``
+        picks: answered all the same, so that the front-end's count of them holds."""
+        kept = []
+        for arrived, m in self._inbox:
+            if m[0] == "req" and drop(m):
+                self._send(("err", m[1], "cancelled", why(m), None))
+            else:
+                kept.append((arrived, m))
+        self._inbox.clear()  # in place: poll holds it
+        self._inbox.extend(kept)
+
     def _drop_client(self, front: int, stats: PollStats) -> bool:
         """A client has gone: what it sent that has not run here does not run for nobody
         (a park, which brings the platform to rest, still does: whether one is left)."""
-        kept = deque()
-        left = False
-        for arrived, message in self._inbox:
-            if message[0] == "req" and message[4][0] == front:
-                if message[2] not in _TO_REST:  # answered all the same: the front-end counts
-                    self._send(("err", message[1], "cancelled", "the client has gone", None))
-                    log.info("command_abandoned", cmd=message[2],
-                             reason="the client left before the loop ran it")
-                    continue
-                left = True
-            kept.append((arrived, message))
-        self._inbox.clear()  # in place: poll holds it
-        self._inbox.extend(kept)
-        return left
+        def mine(m):
+            return m[4][0] == front
+
+        def dropped(m):
+            log.info("command_abandoned", cmd=m[2], reason="the client left before the loop ran it")
+            return "the client has gone"
+
+        self._withdraw(lambda m: mine(m) and m[2] not in _TO_REST, dropped)
+        return any(m[0] == "req" and mine(m) for _a, m in self._inbox)
 
     def _cancel_moves(self, safety_cmd: str, stats: PollStats) -> None:
         """A stop or an estop came: the motion commands sent before it and not yet run here
         are refused, never run after it."""
-        kept = deque()
-        for arrived, message in self._inbox:
-            if message[0] == "req" and COMMANDS[message[2]].moves:
-                stats.errors += 1
-                self._send(("err", message[1], "cancelled", f"cancelled: a {safety_cmd} came "
-                            f"before the loop could run this {message[2]}", None))
-            else:
-                kept.append((arrived, message))
-        self._inbox.clear()  # in place: poll holds it
-        self._inbox.extend(kept)
+        def why(m):
+            stats.errors += 1
+            return f"cancelled: a {safety_cmd} came before the loop could run this {m[2]}"
+
+        self._withdraw(lambda m: COMMANDS[m[2]].moves, why)
 
     def ship_log(self, event_dict: dict) -> bool:
         """A log event of the loop's, written by the front-end (``configure_logging(ship=)``);
@@ -503,9 +526,8 @@ class FrontendLink(Endpoint):
             self._request(message, stats)
         elif kind == "want":
             name = message[1]
-            model = COMMANDS.get(name)
-            if name in _READ_ONLY and model is not None and self._handler is not None:
-                result = self._handler(name, model(), None)
+            if name in _READ_ONLY and self._handler is not None:
+                result = self._handler(name, _READ_ONLY_ARGS[name], None)
                 payload = result.payload if isinstance(result, Encoded) else _pack(dict(result))
                 self._send(("snap", name, payload))
         elif kind == "bound":  # a restarted front-end has the socket
@@ -522,11 +544,8 @@ class FrontendLink(Endpoint):
     def _request(self, message, stats: PollStats) -> None:
         _, key, cmd, args, peer_t, permitted, uploads, scenario_file = message
         stats.requests += 1
-        peer = self._peer(peer_t, permitted)
-        if self._handler is None:
-            self._send(("err", key, "starting", "stewartd is starting; try again in a moment", None))
-            return
-        model = COMMANDS[cmd]
+        peer = self._peer(peer_t, permitted)  # (requests come only once the handler is set:
+        model = COMMANDS[cmd]                    # the front-end answers `starting` before)
         args = model.model_construct(**args)  # validated by the front-end
         self._spooled = (peer.client_id, tuple(tuple(u) for u in uploads or ()), scenario_file)
         try:
@@ -582,6 +601,24 @@ def _unlink(path: str) -> None:
         pass
 
 
+@dataclass
+class _Pending:
+    """A command handed to the loop (or queued for it) whose answer has not come."""
+
+    deferred: Deferred
+    cmd: str
+    client: int
+    uploads: tuple | None  # a run's finished uploads, until the loop takes them
+    scenario_file: str | None  # a run's spooled text, until the loop answers
+    in_flight: bool  # counted in MAX_IN_FLIGHT until the loop takes it
+
+    def discard_files(self) -> None:
+        """The loop will never see it: the spooled text goes (the uploads stay the client's)."""
+        if self.scenario_file is not None:
+            _unlink(self.scenario_file)
+            self.scenario_file = None
+
+
 class Relay:
     """The front-end's handler for the ``CommandServer`` and its half of the link."""
 
@@ -593,14 +630,13 @@ class Relay:
         self.spool = UploadSpool(max_upload_bytes)
         self.ready = False
         self._keys = itertools.count(1)
-        self._pending: dict[int, tuple] = {}  # key -> (deferred, cmd, client, uploads, sent)
+        self._pending: dict[int, _Pending] = {}
         self._queue: deque = deque()  # (key, message) waiting for the loop
         self._in_flight = 0
         self._snaps: dict[str, tuple[Encoded, float, int]] = {}
         self._waiting: dict[str, list[Deferred]] = {}
         self._epoch = 0  # the loop's answers to commands so far: a snapshot before is stale
         self._known: set[int] = set()  # clients the loop has heard of
-        self._scenario_files: dict[int, str] = {}  # a run's spooled text until the loop answers
 
     # -- from clients (the server's handler) -----------------------------------------------------
 
@@ -635,54 +671,46 @@ class Relay:
         message = ("req", key, cmd, dumped, (peer.client_id, peer.pid, peer.uid,
                    peer.gid, sorted(peer.groups)), self.server.is_permitted(peer),
                    None if uploads is None else [list(u) for u in uploads], scenario_file)
-        if scenario_file is not None:
-            self._scenario_files[key] = scenario_file
         d = Deferred(key)
         self._known.add(peer.client_id)
+        self._pending[key] = _Pending(d, cmd, peer.client_id, uploads, scenario_file,
+                                      in_flight=not model.safety)
         if model.safety:  # at once, ahead of anything queued, which it cancels if it moves
-            self._cancel_queued(cmd)
-            self._pending[key] = (d, cmd, peer.client_id, uploads, False)
+            for _key, m, p in self._withdraw_queued(lambda m: COMMANDS[m[2]].moves):
+                self.server.fail(p.deferred, "cancelled", f"cancelled: a {cmd} came before the "
+                                 f"loop could run this {m[2]}")
             if not self.link.send(message):
-                self._pending.pop(key)
+                self._pending.pop(key).discard_files()
                 raise CommandRefused("internal_error", "the loop did not take the command; "
                                      "stewartd's log has the details")
         else:
-            self._pending[key] = (d, cmd, peer.client_id, uploads, True)
             self._queue.append((key, message))
             self.flush()
         return d
 
-    def _cancel_queued(self, safety_cmd: str) -> None:
-        kept = deque()
+    def _withdraw_queued(self, drop) -> list[tuple[int, tuple, _Pending]]:
+        """Take the queued commands ``drop(message)`` picks out of the queue (never sent: their
+        spooled text goes); returns them for the caller to answer or forget."""
+        kept, taken = deque(), []
         for key, message in self._queue:
-            if key is not None and COMMANDS[message[2]].moves:
-                d = self._pending.pop(key)[0]
-                if key in self._scenario_files:
-                    _unlink(self._scenario_files.pop(key))
-                self.server.fail(d, "cancelled", f"cancelled: a {safety_cmd} came before the "
-                                 f"loop could run this {message[2]}")
+            if key is not None and drop(message):
+                p = self._pending.pop(key)
+                p.discard_files()
+                taken.append((key, message, p))
             else:
                 kept.append((key, message))
         self._queue = kept
+        return taken
 
     def gone(self, client_id: int) -> None:
         """A connection has closed: its uploads go, its queued commands too, and the loop is
         told if it knows it."""
         for path in self.spool.drop(client_id):
             _unlink(path)
-        if self._queue:  # (not run for nobody; a park, which brings it to rest, is)
-            kept = deque()
-            for key, message in self._queue:
-                if key is not None and message[4][0] == client_id and message[2] not in _TO_REST:
-                    self._pending.pop(key, None)
-                    structlog.get_logger("stewartd.frontend").info(
-                        "command_abandoned", cmd=message[2],
-                        reason="the client left before the loop took it")
-                    if key in self._scenario_files:
-                        _unlink(self._scenario_files.pop(key))
-                else:
-                    kept.append((key, message))
-            self._queue = kept
+        # (not run for nobody; a park, which brings it to rest, is)
+        for _key, m, _p in self._withdraw_queued(lambda m: m[4][0] == client_id and m[2] not in _TO_REST):
+            structlog.get_logger("stewartd.frontend").info(
+                "command_abandoned", cmd=m[2], reason="the client left before the loop took it")
         if client_id in self._known:
             self._known.discard(client_id)
             if any(m[4][0] == client_id for _k, m in self._queue if m[0] == "req"):
@@ -710,30 +738,29 @@ class Relay:
         server = self.server
         if kind in ("ok", "enc", "err", "deferred"):
             key = message[1]
-            entry = self._pending.get(key)
-            if entry is None:
+            p = self._pending.get(key)
+            if p is None:
                 return
-            d, cmd, client, uploads, counted = entry
-            if counted:  # taken by the loop: the next may go
+            if p.in_flight:  # taken by the loop: the next may go
                 self._in_flight = max(0, self._in_flight - 1)
-                self._pending[key] = (d, cmd, client, uploads, False)
-            if cmd not in _READ_ONLY:
+                p.in_flight = False
+            if p.cmd not in _READ_ONLY:
                 self._epoch += 1  # a command was answered: what status says may have changed
-            if uploads and kind != "err":  # the run took them: the planner removes them
-                self.spool.take(client, [name for name, _ in uploads])
-                self._pending[key] = (d, cmd, client, None, False)
-            text_file = self._scenario_files.pop(key, None)
-            if text_file is not None and kind == "err":  # refused: the planner never saw it
-                _unlink(text_file)
+            if kind == "err":  # refused: the planner never saw the text; the uploads stay
+                p.discard_files()
+            else:  # the run took them: the planner removes them
+                if p.uploads:
+                    self.spool.take(p.client, [name for name, _ in p.uploads])
+                p.uploads = p.scenario_file = None
             if kind == "deferred":
                 return
             del self._pending[key]
             if kind == "ok":
-                server.complete(d, message[2])
+                server.complete(p.deferred, message[2])
             elif kind == "enc":
-                server.complete(d, Encoded.from_payload(message[2]))
+                server.complete(p.deferred, Encoded.from_payload(message[2]))
             else:
-                server.fail(d, message[2], message[3], message[4])
+                server.fail(p.deferred, message[2], message[3], message[4])
         elif kind == "snap":
             enc = Encoded.from_payload(message[2])
             self._snaps[message[1]] = (enc, time.monotonic(), self._epoch)
@@ -788,7 +815,7 @@ def frontend_main(sock: socket.socket, socket_path: str, options: dict, max_uplo
     try:
         while True:
             # (a queue waits for the loop's answers, which wake this up: no need to spin)
-            busy = server.has_output
+            busy = server.has_output or link.has_output
             ready, _, _ = select.select([link, server], [], [], 0.001 if busy else 0.02)
             if link in ready:
                 try:
@@ -797,6 +824,7 @@ def frontend_main(sock: socket.socket, socket_path: str, options: dict, max_uplo
                 except EOFError:
                     break
             server.poll(0.005)
+            link.flush()
             relay.flush()
     finally:
         server.close()

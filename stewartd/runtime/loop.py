@@ -225,8 +225,7 @@ class ControlLoop:
         self.volts = np.zeros(6)
         self.dump_open = False
         self.cycles = 0
-        #: board errors since start: reads and writes that failed, timeouts among them, the last
-        #: board errors: failed reads and writes (timeouts among them), late samples (within
+        #: board errors since start: failed reads and writes (timeouts among them), late samples (within
         #: io.late_samples_allowed: no fault), the last message
         self.board_errors: dict = {"read": 0, "write": 0, "timeouts": 0, "late": 0, "last": None}
         self._late = 0  # consecutive cycles without a new sample

@@ -229,3 +229,32 @@ def test_a_killed_front_end_is_restarted_and_its_clients_forgotten(link):
     t, box = _client(lambda: call(link.path, "engage", timeout_s=20))
     _serving(link, lambda: "result" in box or "error" in box)
     assert box.get("result", {}).get("cmd") == "engage", box
+
+
+def test_a_message_the_link_takes_only_part_of_is_never_left_half_sent():
+    """A telemetry block larger than what the socket pair holds: the rest waits and goes first,
+    so the reader never sees two messages' datagrams mixed."""
+    import socket
+
+    from stewartd.runtime.frontend import _Link
+
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    sender, reader = _Link(a), _Link(b)
+    a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 150_000)  # a couple of 64 KiB datagrams
+    big = ("push", 1, b"\x01" * 600_000)
+    assert sender.send(big)  # some of it went
+    assert sender.has_output  # the rest waits
+    assert not sender.send(("small",))  # nothing of the next goes before the rest of the first
+    got = []
+    for _ in range(1000):
+        while (m := reader.recv()) is not None:
+            got.append(m)
+        if not sender.flush():
+            continue
+        if len(got) == 1 and sender.send(("small",)):
+            continue
+        if len(got) == 2:
+            break
+    assert got == [list(big), ["small"]]
+    sender.close()
+    reader.close()
