@@ -63,13 +63,16 @@ def _run(loop, profile) -> None:
         loop.run(profile)
 
 
-def _prepare(config: str, controller: str | None, scenario: str, design: str):
+def _prepare(config: str, controller: str | None, scenario: str, design: str, compiled: bool = True):
     """The loop as the daemon builds it, ENGAGED and running the scenario's profile.
     ``design="trajectory"``: a robust law is designed over the profile before the engage too
     (``design_for``, as ``stewartctl sim`` does), not only for the run."""
     overrides = [f'controller.name="{controller}"'] if controller else None
     rig = load_rig(config, overrides)
-    loop = assemble(rig, "sil").loop
+    try:
+        loop = assemble(rig, "sil", compiled=compiled).loop
+    except TypeError:  # before the compiled option
+        loop = assemble(rig, "sil").loop
     board = loop.board
     dt = loop.dt_s
     sc = load_scenario(scenario)
@@ -196,6 +199,8 @@ def main() -> int:
     parser.add_argument("--scenario", default="paper-angular", help="built-in scenario (default paper-angular)")
     parser.add_argument("--design", choices=("daemon", "trajectory"), default="daemon",
                         help="a robust law's design: the daemon's (default) or over the profile")
+    parser.add_argument("--numpy", action="store_true",
+                        help="the numpy forward kinematics, not the compiled one (numba)")
     parser.add_argument("--no-stages", action="store_true", help="skip the per-stage pass")
     parser.add_argument("--json", nargs="?", const="-", metavar="OUT",
                         help="JSON instead of the table (to OUT if given)")
@@ -206,7 +211,8 @@ def main() -> int:
     design = args.design
     while True:
         try:
-            rig, loop, profile = _prepare(args.config, args.controller, args.scenario, design)
+            rig, loop, profile = _prepare(args.config, args.controller, args.scenario, design,
+                                          not args.numpy)
             total, info = _drive(loop, profile, n)
             failure = (f"the supervisor stopped the run: {info['fault']['message']}"
                        if info["cycles_not_engaged"] else None)
@@ -222,10 +228,12 @@ def main() -> int:
     result = {"config": args.config, "controller": rig.controller.name, "scenario": args.scenario,
               "cycles": n, "python": platform.python_version(), "numpy": np.__version__,
               "machine": platform.machine(), "cycle": _stats(total), "run": info,
-              "budget_p99_us": BUDGET_P99_US, "design": design, "notes": notes}
+              "budget_p99_us": BUDGET_P99_US, "design": design, "notes": notes,
+              "fk_compiled": bool(getattr(rig.solver, "compiled", False))}
 
     if not args.no_stages:
-        _, loop2, profile2 = _prepare(args.config, args.controller, args.scenario, design)
+        _, loop2, profile2 = _prepare(args.config, args.controller, args.scenario, design,
+                                          not args.numpy)
         st = _Stages(n)
         total2, info2 = _drive(loop2, profile2, n, st)
         st.detach(loop2)  # do not leave timers on the rig's cached solver
@@ -246,7 +254,8 @@ def main() -> int:
         return 0
 
     c = result["cycle"]
-    print(f"{result['controller']} on {args.scenario} ({rig.rig.name}), {n} cycles, lockstep, gc off")
+    fk = "compiled" if result["fk_compiled"] else "numpy"
+    print(f"{result['controller']} on {args.scenario} ({rig.rig.name}), {n} cycles, lockstep, gc off, FK {fk}")
     print(f"cycle      p50 {c['p50_us']:7.1f} us   p99 {c['p99_us']:7.1f} us   max {c['max_us']:7.1f} us"
           f"   (budget p99 {BUDGET_P99_US:.0f} us: {'ok' if c['p99_us'] <= BUDGET_P99_US else 'OVER'})")
     for note in notes:

@@ -104,6 +104,56 @@ class KinematicsSolver:
         # side [r | I]
         self._chord: np.ndarray | None = None
         self._rhs = np.asfortranarray(np.hstack([np.zeros((6, 1)), np.eye(6)]))
+        # the compiled solve (stewartd.rig.compiled) once use_compiled() has loaded it
+        self._compiled = None
+
+    @property
+    def compiled(self) -> bool:
+        """True when :meth:`solve_forward` runs compiled (:meth:`use_compiled`)."""
+        return self._compiled is not None
+
+    def use_compiled(self, enable: bool = True) -> bool:
+        """Solve the forward kinematics with the compiled kernel of :mod:`stewartd.rig.compiled`
+        (numba: the ``fast`` extra). Loads (or compiles, the first time on a machine) the kernel
+        and runs it once, so that the first cycle does not. Returns whether it is in use: False
+        when numba is not installed or ``enable`` is False (the numpy solve, the reference)."""
+        if not enable:
+            self._compiled = None
+            return False
+        try:
+            from stewartd.rig import compiled
+        except ImportError:
+            self._compiled = None
+            return False
+        kernel = compiled.fk_solve
+        P = np.ascontiguousarray(self.platform_m)
+        offset = np.ascontiguousarray(self._offset)
+        max_step = np.ascontiguousarray(_MAX_STEP)
+        tol2 = self.tolerance_m**2
+        max_it = self.max_iterations
+        reasons = {compiled.CONVERGED: "", compiled.SINGULAR: "the Jacobian is singular at the iterate",
+                   compiled.NO_REDUCTION: "no step reduces the residual",
+                   compiled.NOT_FINITE: "the residual is not finite"}
+        no_convergence = compiled.NO_CONVERGENCE
+        sqrt = math.sqrt
+        empty = np.empty
+        # the kernel's arguments, always of one type (a read-only or strided array would be
+        # another numba signature: a compilation inside a cycle)
+        t_buf = np.empty(6)
+        g_buf = np.empty(6)
+
+        def solve(target: np.ndarray, guess: np.ndarray) -> ForwardResult:
+            q = empty(6)
+            t_buf[:] = target
+            g_buf[:] = guess
+            it, rr, code = kernel(P, offset, t_buf, g_buf, tol2, max_it, max_step, q)
+            reason = (f"no convergence in {it} iterations" if code == no_convergence
+                      else reasons[code])
+            return ForwardResult(q, it, sqrt(rr) if rr == rr else _INF, code == 0, reason)
+
+        solve(self.inverse(self.neutral_pose), self.neutral_pose)  # load it now, not in a cycle
+        self._compiled = solve
+        return True
 
     # -- single pose -----------------------------------------------------------------------
 
@@ -237,13 +287,16 @@ class KinematicsSolver:
         q = self.neutral_pose if guess is None else np.asarray(guess, dtype=float)
         q_l = q.tolist() if q.shape == (6,) else None
         memo = self._memo
-        memo_hit = memo is not None and memo[0] == q_l  # a pose in the memo is finite
+        memo_hit = memo is not None and memo[0] == q_l and self._compiled is None  # finite
         if memo_hit:
             trig, M, buf, y = memo[1]  # y(q) from the last solve's final iterate
         else:
             if q_l is None or not (max(q_l) < _INF and min(q_l) > -_INF and sum(q_l) == sum(q_l)):
                 q = self.neutral_pose  # a useless guess: start from neutral (q is never modified)
                 q_l = [0.0] * 6
+            if self._compiled is not None:
+                result = self.last = self._compiled(target, q)
+                return result
             trig, M, buf, y = self._fk_legs(q_l)
         tol2 = self.tolerance_m**2
         r = y - target

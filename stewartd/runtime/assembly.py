@@ -50,6 +50,7 @@ class Assembly:
     loop: ControlLoop
     period_s: float
     transfer: str | None = None  #: why a transfer law moves the platform off neutral, if one does
+    compiled: bool = False  #: the cycle's forward kinematics is compiled (numba), not numpy's
 
     @property
     def lockstep(self) -> bool:
@@ -107,7 +108,8 @@ def standing_design(rig: RigConfig, law: str) -> tuple[Design, bool, str]:
 def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = None,
              design: Design | str | None = STANDING, seed: int = 0, faults=(), overrides=None,
              initial_pose=None, supervised: bool = True, planner=None,
-             lockstep: bool = False, device: str | None = None) -> Assembly:
+             lockstep: bool = False, device: str | None = None,
+             compiled: bool = True) -> Assembly:
     """Build and activate the board, and build the loop around it.
 
     - ``controller``: a law by name (default the rig's ``controller.name``);
@@ -118,7 +120,10 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
       hovering at the settled pose); refused for a board that is not simulated;
     - ``planner``: the planner the loop uses (default: inline, at once);
     - ``lockstep``: the board must run on the simulated clock;
-    - ``device``: a hardware board's device, instead of the rig file's (``--device``).
+    - ``device``: a hardware board's device, instead of the rig file's (``--device``);
+    - ``compiled``: the cycle's forward kinematics compiled where numba is installed (the
+      ``fast`` extra; ``Assembly.compiled`` says whether it is), else numpy's, the reference
+      (the same poses, tested; ``False`` asks for numpy's).
     """
     from hal.registry import board_class, open_board
 
@@ -149,6 +154,7 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
         design, needs_transfer, why = standing_design(rig, name)
         if needs_transfer:
             transfer, reason = controller_class("pd")(rig), why
+    fast = rig.solver.use_compiled(compiled)
     board = open_board(backend, rig, **options)
     try:
         board.activate()
@@ -159,4 +165,4 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
     except BaseException:
         board.close()
         raise
-    return Assembly(rig, board, loop, dt, reason)
+    return Assembly(rig, board, loop, dt, reason, fast)

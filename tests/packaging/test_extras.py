@@ -1,5 +1,6 @@
-"""Install extras: a rig PC with a hardware board installs neither numba (the SIL plant's JIT)
-nor matplotlib (plots). Their absence is simulated by an import hook that refuses them in a
+"""Install extras: a rig PC with a hardware board needs neither numba (the SIL plant's JIT, and
+the compiled forward kinematics of the ``fast`` extra, without which the numpy one serves) nor
+matplotlib (plots). Their absence is simulated by an import hook that refuses them in a
 fresh interpreter (this machine has both installed, for the dev extra)."""
 
 from __future__ import annotations
@@ -52,10 +53,11 @@ def test_a_hardware_board_daemon_imports_neither_numba_nor_matplotlib():
         asm = assemble(load_rig("config/prototype.toml"), "stand-in")
         asm.loop.cycle()
         loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("numba", "matplotlib", "hal"))
-        print(" ".join(loaded))
+        print(f"compiled={asm.compiled}", " ".join(loaded))
     ''')
     assert p.returncode == 0, p.stderr
-    loaded = p.stdout.split()
+    compiled, *loaded = p.stdout.split()
+    assert compiled == "compiled=False"  # the numpy forward kinematics, without the fast extra
     assert "numba" not in loaded and "matplotlib" not in loaded, loaded
     assert "hal.sil" not in loaded and "hal.base" in loaded  # the hook did not stop the rest
 
