@@ -16,6 +16,7 @@ from hal.base import Board, HALError
 BACKENDS: dict[str, tuple[str, str]] = {
     "sil": ("hal.sil.board", "SilBoard"),
     "serial": ("hal.serial.board", "SerialBoard"),
+    "can": ("hal.can.board", "CanBoard"),
 }
 #: the install extra a backend's libraries come with
 EXTRAS: dict[str, tuple[str, str]] = {

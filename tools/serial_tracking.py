@@ -87,6 +87,7 @@ def main() -> int:
     emu = subprocess.Popen([PY, str(REPO / "tools/board-emulator"), "--config", args.config,
                             "--link", link], cwd=REPO, stdout=subprocess.PIPE, text=True)
     try:
+        emu.stdout.readline()  # device: ...
         print(emu.stdout.readline().strip(), flush=True)
         results = {"serial": one_run(args.config, str(work / "s.sock"),
                                      ["--backend", "serial", "--device", link], "realtime",

@@ -9,12 +9,19 @@ Per control cycle (the budget is ``hal.links.can_budget``):
 | sample k (k = 0, 1, ...) | base + 1 + k | board | 8 (the last: fewer) | sequence (0: 4), then AD channels 5k ... 5k + 4 (4 + 12 j: 12) |
 | command 1 | base + 1 + S | host | 8 | sequence (0: 4), valves 1-5 (4 + 12 j: 12) |
 | command 2 | base + 2 + S | host | 3 | sequence (0: 4), flags (4: 4; bit 0 dump valve open, bit 1 enable), valve 6 (8: 12) |
+| hello request | base + 3 + S | host | 0 | (none: the host asks who is there, at open) |
+| hello | base + 4 + S | board | 8 | protocol version (0: 8), AD channels (8: 8), status (16: 8), identity (24: 40, five ASCII bytes) |
+| status | base + 5 + S | board | 1 | status (0: 8; bit 0 watchdog tripped, bit 1 board fault) |
 
 S is the number of sample frames, ``ceil(channels / 5)``. The 4-bit sequence of every frame of
 a cycle is the trigger's counter mod 16, so a receiver knows which frames belong together. The
 board takes its sample on the trigger and sends its sample frames at once; it applies a
 command when both its frames have come with the same sequence; without a command for
-``io.watchdog_s`` it nulls the valves.
+``io.watchdog_s`` it nulls the valves and opens the dump valve, and sends a status frame with
+the watchdog bit set; it sends one whenever its status changes (not every cycle: the budget
+counts the per-cycle frames only), and its status is in every hello. A tripped watchdog stays
+tripped until the next hello request (the host's reopen). Hello and status frames carry no
+sequence.
 
 :func:`dbc_text` writes this layout as a DBC file (``docs/stewartd-board.dbc`` for the
 reference rigs' 20 channels at base 0x100); a test decodes frames recorded from a python-can bus
@@ -31,6 +38,8 @@ CHANNELS_PER_FRAME = 5
 CODE_BITS = 12
 SEQ_BITS = 4
 FLAG_DUMP, FLAG_ENABLE = 0x1, 0x2
+STATUS_WATCHDOG, STATUS_FAULT = 0x1, 0x2
+IDENTITY_BYTES = 5
 VALVES = 6
 
 
@@ -46,14 +55,42 @@ class Ids:
     samples: tuple[int, ...]
     command1: int
     command2: int
+    hello_request: int
+    hello: int
+    status: int
 
     @classmethod
     def of(cls, base_id: int, channels: int) -> Ids:
         s = sample_frames(channels)
-        ids = cls(base_id, tuple(base_id + 1 + k for k in range(s)), base_id + 1 + s, base_id + 2 + s)
-        if ids.command2 > 0x7FF:
-            raise ValueError(f"base_id {base_id:#x} leaves no room for {s + 3} 11-bit identifiers")
+        ids = cls(base_id, tuple(base_id + 1 + k for k in range(s)), base_id + 1 + s,
+                  base_id + 2 + s, base_id + 3 + s, base_id + 4 + s, base_id + 5 + s)
+        if ids.status > 0x7FF:
+            raise ValueError(f"base_id {base_id:#x} leaves no room for {s + 6} 11-bit identifiers")
         return ids
+
+    def from_board(self) -> tuple[int, ...]:
+        """The identifiers the board sends (the host's receive filter)."""
+        return (*self.samples, self.hello, self.status)
+
+
+@dataclass(frozen=True)
+class Hello:
+    version: int
+    channels: int
+    status: int
+    identity: str
+
+
+def encode_hello(channels: int, identity: str, status: int = 0,
+                 version: int = PROTOCOL_VERSION) -> bytes:
+    ident = identity.encode("ascii", "replace")[:IDENTITY_BYTES].ljust(IDENTITY_BYTES, b" ")
+    return bytes((version & 0xFF, channels & 0xFF, status & 0xFF)) + ident
+
+
+def decode_hello(data: bytes) -> Hello:
+    if len(data) != 3 + IDENTITY_BYTES:
+        raise ValueError(f"a hello frame has {3 + IDENTITY_BYTES} bytes, not {len(data)}")
+    return Hello(data[0], data[1], data[2], data[3:].decode("ascii", "replace").rstrip())
 
 
 def _pack(fields: list[tuple[int, int]], nbytes: int) -> bytes:
@@ -149,6 +186,12 @@ def dbc_text(channels: int, base_id: int, channel_names=None) -> str:
     message(ids.command2, "command_2", 3, "HOST",
             [("sequence", 0, SEQ_BITS, "BOARD"), ("flags", 4, 4, "BOARD"),
              ("valve6_code", 8, CODE_BITS, "BOARD")])
+    message(ids.hello_request, "hello_request", 0, "HOST", [])
+    message(ids.hello, "hello", 8, "BOARD",
+            [("protocol_version", 0, 8, "HOST"), ("channels", 8, 8, "HOST"),
+             ("status", 16, 8, "HOST"), ("identity", 24, 8 * IDENTITY_BYTES, "HOST")])
+    message(ids.status, "status", 1, "BOARD", [("status", 0, 8, "HOST")])
     lines.append('CM_ "The stewartd CAN DAQ board (hal/can/protocol.py): a trigger a cycle, the '
-                 'board\'s samples, the host\'s commands; 12-bit codes, a 4-bit sequence.";')
+                 'board\'s samples, the host\'s commands; 12-bit codes, a 4-bit sequence; hello and status '
+                 'frames at open and on a change of the board\'s status.";')
     return "\n".join(lines) + "\n"

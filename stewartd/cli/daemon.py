@@ -39,7 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", required=True, help="rig configuration (TOML)")
     parser.add_argument("--backend", help="HAL backend (default: the rig file's board.backend)")
     parser.add_argument("--device", help="a hardware board's device (default: the rig file's "
-                        "board.serial.device)")
+                        "board.serial.device, or board.can.channel)")
+    parser.add_argument("--can-interface", help="the CAN board's python-can interface: socketcan, "
+                        "slcan, virtual, ... (default: the rig file's board.can.interface)")
     parser.add_argument("--socket", default=DEFAULT_SOCKET, help=f"command socket (default {DEFAULT_SOCKET})")
     parser.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     parser.add_argument("--seed", type=int, default=0, help="SIL plant seed")
@@ -101,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
             planner = ProcessPlanner(config_text, args.config)
         # (building takes seconds: a cold numba cache, 20 s)
         assembly = assemble(rig, args.backend, seed=args.seed, faults=faults, planner=planner,
-                            lockstep=args.clock == "lockstep", device=args.device)
+                            lockstep=args.clock == "lockstep", device=args.device,
+                            can_interface=args.can_interface)
         log = structlog.get_logger("stewartd")
         if assembly.transfer:
             log.info("transfer_controller", law=rig.controller.name, transfer="pd",

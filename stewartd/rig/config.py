@@ -502,6 +502,8 @@ class CanLink(_Section):
     bitrate: Annotated[int, Field(ge=10_000, le=1_000_000, strict=True)] = 1_000_000
     base_id: Annotated[int, Field(ge=0, le=0x7F0, strict=True)] = Field(
         default=0x100, description="the board's first 11-bit identifier (trigger; then samples, commands)")
+    sleep_after_open_s: Annotated[float, Field(ge=0, le=5, **_F)] = Field(
+        default=0.0, description="slcan only: python-can's wait after opening the serial port (its default 2 s)")
 
 
 class BoardSettings(_Section):

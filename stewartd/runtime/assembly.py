@@ -109,7 +109,7 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
              design: Design | str | None = STANDING, seed: int = 0, faults=(), overrides=None,
              initial_pose=None, supervised: bool = True, planner=None,
              lockstep: bool = False, device: str | None = None,
-             compiled: bool = True) -> Assembly:
+             can_interface: str | None = None, compiled: bool = True) -> Assembly:
     """Build and activate the board, and build the loop around it.
 
     - ``controller``: a law by name (default the rig's ``controller.name``);
@@ -121,6 +121,8 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
     - ``planner``: the planner the loop uses (default: inline, at once);
     - ``lockstep``: the board must run on the simulated clock;
     - ``device``: a hardware board's device, instead of the rig file's (``--device``);
+    - ``can_interface``: the CAN board's python-can interface, instead of the rig file's
+      ``board.can.interface`` (``--can-interface``);
     - ``compiled``: the cycle's forward kinematics compiled where numba is installed (the
       ``fast`` extra; ``Assembly.compiled`` says whether it is), else numpy's, the reference
       (the same poses, tested; ``False`` asks for numpy's).
@@ -142,6 +144,10 @@ def assemble(rig: RigConfig, backend: str = "sil", *, controller: str | None = N
                             f"not the {backend!r} board")
     else:
         options = {} if device is None else {"device": device}
+    if can_interface is not None:
+        if backend != "can":
+            raise AssemblyError(f"a CAN interface is for the 'can' board, not {backend!r}")
+        options["interface"] = can_interface
     name = controller or rig.controller.name
     law = controller_class(name)
     transfer = None

@@ -139,6 +139,7 @@ def test_stewartd_drives_the_emulated_board_over_the_serial_link(tmp_path):
                            stdout=subprocess.PIPE, text=True)
     daemon = None
     try:
+        assert emu.stdout.readline().startswith("device: /dev/pts/")
         assert "board-emulator:" in emu.stdout.readline()
         daemon = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config",
                                    "config/prototype.toml", "--backend", "serial", "--device",
@@ -203,6 +204,7 @@ def test_stewartd_refuses_a_board_of_another_layout_before_anything_moves(tmp_pa
                             "config/prototype.toml", "--link", link], cwd=REPO, env=env,
                            stdout=subprocess.PIPE, text=True)
     try:
+        assert emu.stdout.readline().startswith("device: /dev/pts/")
         assert "board-emulator:" in emu.stdout.readline()
         p = subprocess.run([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(rig_file),
                             "--backend", "serial", "--device", link, "--socket",

@@ -1,0 +1,122 @@
+"""What every board emulator shares: the SIL plant on the board's own clock, the board's
+watchdog, injected link faults and a queue of timed events (``hal.serial.emulator``,
+``hal.can.emulator``).
+
+The plant (:class:`hal.sil.HydraulicPlant`) runs in real time, one control period a step, with
+the valve volts of the last command from the moment it was taken. The watchdog nulls the valves
+when no command has come for ``io.watchdog_s``; each trip is kept (``watchdog_events``) and
+reported (``on_watchdog``). Faults are ``(kind, at_s, duration_s)`` on the board's clock; what
+each kind does is the transport's.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+
+import numpy as np
+
+FAULT_KINDS = ("corrupt", "drop", "repeat", "stall", "unplug")
+
+
+@dataclass(frozen=True)
+class LinkFault:
+    kind: str
+    at_s: float
+    duration_s: float = 0.0
+
+    def active(self, t_s: float) -> bool:
+        return self.at_s <= t_s < self.at_s + max(self.duration_s, 1e-9) or (
+            self.kind == "unplug" and t_s >= self.at_s)
+
+
+def parse_fault(text: str) -> LinkFault:
+    """``KIND:AT_S[+DURATION_S]`` (``corrupt:5+0.5``, ``unplug:12``)."""
+    kind, _, when = text.partition(":")
+    at, _, dur = when.partition("+")
+    if kind not in FAULT_KINDS:
+        raise ValueError(f"fault {text!r}: kind must be one of {', '.join(FAULT_KINDS)}")
+    try:
+        return LinkFault(kind, float(at), float(dur) if dur else 0.0)
+    except ValueError:
+        raise ValueError(f"fault {text!r}: expected KIND:AT_S[+DURATION_S]") from None
+
+
+class EmulatedBoard:
+    """The plant, the watchdog, the faults and the event queue of one emulated board."""
+
+    def __init__(self, rig, *, seed: int = 0, faults=(), plant_overrides=None):
+        from hal.sil.plant import HydraulicPlant
+
+        self.rig = rig
+        self.faults = tuple(faults)
+        self.channels = rig.channel_layout.count
+        io = rig.io
+        self._ad_lo, self._ad_step, self._ad_max = io.ad_range_v[0], io.ad_step_v, 2**io.ad_bits - 1
+        self._da_lo, self._da_step = io.da_range_v[0], io.da_step_v
+        self.period_s = 1.0 / rig.loop.rate_hz
+        self.watchdog_s = io.watchdog_s
+        self.plant = HydraulicPlant(rig, seed=seed, overrides=plant_overrides)
+        self._events: list[tuple[float, int, str, object]] = []  # (due, order, kind, data)
+        self._order = 0
+        self._valves = self.plant.null_bias_v()
+        self._dump = False
+        self._last_command_t: float | None = None
+        self._watchdog = False
+        self._plant_t = 0.0
+        self.commands = self.samples = 0
+        self.unplugged = False
+        #: (last command, valves nulled) board times of each watchdog trip
+        self.watchdog_events: list[tuple[float, float]] = []
+        self.on_watchdog = None  # called with the same two times
+
+    def _at(self, due: float, kind: str, data=None) -> None:
+        self._order += 1
+        heapq.heappush(self._events, (due, self._order, kind, data))
+
+    def _due(self, now: float) -> list[tuple[str, object]]:
+        """The events due by ``now``, in order."""
+        out = []
+        while self._events and self._events[0][0] <= now:
+            _, _, kind, data = heapq.heappop(self._events)
+            out.append((kind, data))
+        return out
+
+    def _next_due(self) -> float:
+        """When the next step of the plant or the next event is due (board time)."""
+        due = self._plant_t + self.period_s
+        return min(due, self._events[0][0]) if self._events else due
+
+    def _fault(self, kind: str, t: float) -> bool:
+        return any(f.kind == kind and f.active(t) for f in self.faults)
+
+    def _codes(self) -> list[int]:
+        volts = self.plant.read()
+        codes = np.clip(np.rint((volts - self._ad_lo) / self._ad_step), 0, self._ad_max)
+        return codes.astype(int).tolist()
+
+    def _command(self, t: float, codes, dump: bool) -> None:
+        """A command taken at board time ``t``: the valves from now, the watchdog re-armed."""
+        self.commands += 1
+        self._last_command_t = t
+        self._watchdog = False
+        self._valves = self._da_lo + self._da_step * np.asarray(codes, dtype=float)
+        self._dump = bool(dump)
+
+    def _watchdog_tripped(self, last_command_t: float, t: float) -> None:
+        """A transport's hook: the watchdog has just nulled the valves."""
+
+    def _step_plant(self, now: float) -> None:
+        """The plant up to board time ``now``, a period a step; the watchdog checked each."""
+        while self._plant_t + self.period_s <= now:
+            t = self._plant_t
+            if (self._last_command_t is not None and not self._watchdog
+                    and t - self._last_command_t > self.watchdog_s):
+                self._watchdog = True
+                self._valves = np.zeros(6)
+                self.watchdog_events.append((self._last_command_t, t))
+                if self.on_watchdog is not None:
+                    self.on_watchdog(self._last_command_t, t)
+                self._watchdog_tripped(self._last_command_t, t)
+            self.plant.step(self._valves, self.period_s, dump_open=self._dump)
+            self._plant_t += self.period_s
