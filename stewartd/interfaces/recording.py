@@ -1,12 +1,12 @@
 """Per-cycle telemetry: the file format; record every control cycle to it, read it back, and
 write a recording from the daemon's stream (:class:`StreamWriter`).
 
-File format (version 1)
+File format (version 2; version 1, without ``link_errors``, still reads)
 -----------------------
 A recording is a sequence of *frames*. Each frame is a 4-byte big-endian unsigned length
 followed by that many bytes of one msgpack map. Frame 0 is the header::
 
-    {"format": "stewartd-telemetry", "version": 1,
+    {"format": "stewartd-telemetry", "version": 2,
      "config_toml": <the rig configuration text>, "config_sha256": <sha256 hex of its UTF-8>,
      "meta": {...}, "fields": [[name, width, dtype], ...], "frame_cycles": n}
 
@@ -52,7 +52,13 @@ from stewartd.errors import StewartdError
 from stewartd.interfaces.framing import MAX_PAYLOAD_BYTES, PREFIX, frame_bytes
 
 FORMAT = "stewartd-telemetry"
-VERSION = 1
+VERSION = 2
+#: versions this reader reads (1 had no ``link_errors``: a file of it simply lacks the field)
+READABLE_VERSIONS = (1, 2)
+#: the board link's error counters in ``link_errors``, in this order (a board counts the kinds
+#: its protocol has: serial crc, framing, sequence, timeouts, watchdog; CAN framing, sequence,
+#: repeated, stale, timeouts, watchdog, bus; the others stay 0)
+LINK_ERROR_KINDS = ("crc", "framing", "sequence", "repeated", "stale", "timeouts", "watchdog", "bus")
 
 #: The per-cycle schema: field name -> (width, dtype). Order is the file's and the CSV's order.
 FIELDS: Mapping[str, tuple[int, str]] = MappingProxyType({
@@ -68,6 +74,7 @@ FIELDS: Mapping[str, tuple[int, str]] = MappingProxyType({
     "compute_s": (1, "float32"),      # compute time of the cycle (s)
     "lateness_s": (1, "float32"),     # wake-up lateness of the cycle (s)
     "faults": (1, "uint32"),          # fault bit mask
+    "link_errors": (8, "uint32"),     # the board link's error counts (LINK_ERROR_KINDS), since start
 })
 
 _POSE_COMPONENTS = ("surge_m", "sway_m", "heave_m", "roll_rad", "pitch_rad", "yaw_rad")
@@ -125,7 +132,8 @@ def _dtype(name: str) -> np.dtype:
 def column_names(field: str) -> tuple[str, ...]:
     """CSV column names of one field: ``t_s``; ``pose_cmd_surge_m`` ... ``pose_cmd_yaw_rad``
     (and ``pose_est_*``); ``y_m_1`` ... ``y_m_6`` for the per-leg fields; ``p_a1_pa``,
-    ``p_b1_pa``, ..., ``p_supply_pa``, ``p_return_pa`` for the pressures."""
+    ``p_b1_pa``, ..., ``p_supply_pa``, ``p_return_pa`` for the pressures; ``link_crc`` ...
+    ``link_bus`` for the link's error counts."""
     if field not in FIELDS:
         raise TelemetryValueError(f"unknown telemetry field {field!r}: expected one of "
                                   f"{', '.join(FIELDS)}")
@@ -136,6 +144,8 @@ def column_names(field: str) -> tuple[str, ...]:
         return tuple(f"{field}_{c}" for c in _POSE_COMPONENTS)
     if field == "pressures_pa":
         return _PRESSURE_COMPONENTS
+    if field == "link_errors":
+        return tuple(f"link_{k}" for k in LINK_ERROR_KINDS)
     return tuple(f"{field}_{k}" for k in range(1, width + 1))
 
 
@@ -396,8 +406,9 @@ def _check_header(path, h) -> tuple[tuple[str, ...], int]:
     if h.get("format") != FORMAT:
         raise bad(f"not a {FORMAT} file (format {h.get('format')!r})")
     version = h.get("version")
-    if version != VERSION or isinstance(version, bool):
-        raise bad(f"unsupported version {version!r} (this reader knows version {VERSION})")
+    if version not in READABLE_VERSIONS or isinstance(version, bool):
+        raise bad(f"unsupported version {version!r} (this reader knows versions "
+                  f"{', '.join(map(str, READABLE_VERSIONS))})")
     missing = [k for k in ("config_toml", "config_sha256", "meta", "fields", "frame_cycles")
                if k not in h]
     if missing:
@@ -438,7 +449,7 @@ def read_recording(path) -> Recording:
     A file cut inside its last frame (as after a crash mid-write) gives the complete frames and
     ``truncated = True``. Anything else that does not fit the format raises
     :class:`TelemetryFormatError` with the file and the frame index: a header that is not
-    ``stewartd-telemetry`` version 1, a config text that does not match its SHA-256, a frame
+    ``stewartd-telemetry`` version 1 or 2, a config text that does not match its SHA-256, a frame
     that is not msgpack, a frame whose fields or byte counts do not match the header, a length
     prefix larger than any frame of this header could be.
     """

@@ -42,12 +42,12 @@ class TelemetryTap:
         self._scalars = (b["t_s"][:, 0], b["state"][:, 0], b["compute_s"][:, 0],
                          b["lateness_s"][:, 0], b["faults"][:, 0])
         self._rows = (b["pose_cmd"], b["y_d"], b["y_m"], b["y_dot_est"], b["pose_est"],
-                      b["valve_v"], b["pressures_pa"])
+                      b["valve_v"], b["pressures_pa"], b["link_errors"])
         self.i = 0
         self.blocks = 0  # full blocks so far
 
     def store(self, t_s, state, compute_s, lateness_s, faults, pose_cmd, y_d, y_m, y_dot_est,
-              pose_est, valve_v, pressures_pa) -> bool:
+              pose_est, valve_v, pressures_pa, link_errors=None) -> bool:
         i = self.i
         s = self._scalars
         s[0][i] = t_s
@@ -63,6 +63,8 @@ class TelemetryTap:
         r[4][i] = pose_est
         r[5][i] = valve_v
         r[6][i] = pressures_pa
+        if link_errors is not None:  # a board without a link: the zeros the block began with
+            r[7][i] = link_errors
         i += 1
         if i == self.block_cycles:
             self.i = 0

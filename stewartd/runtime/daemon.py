@@ -606,7 +606,8 @@ class Daemon:
         if self.subscriptions:
             if self.tap.store(loop.t_s, STATE_CODES[loop.state], self._last_compute_s,
                               self._last_lateness_s, loop.fault_mask, loop.pose_cmd, loop.y_setpoint,
-                              loop.y_m, loop.y_dot, loop.pose_meas, loop.volts, loop.pressures_pa):
+                              loop.y_m, loop.y_dot, loop.pose_meas, loop.volts, loop.pressures_pa,
+                              loop.link_error_counts):
                 self._publish()
         if self._run is not None:
             self._record_run()

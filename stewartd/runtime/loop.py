@@ -33,6 +33,7 @@ from stewartd.control.channels import ChannelMap
 from stewartd.control.estimator import VelocityEstimator
 from stewartd.control.trajectory import LegTrajectory, MoveProfile, Profile, smoothstep
 from stewartd.errors import StewartdError
+from stewartd.interfaces.recording import LINK_ERROR_KINDS
 from stewartd.rig.kinematics import inverse
 from stewartd.runtime.planner import InlinePlanner, PlanRefused
 from stewartd.runtime.supervisor import (
@@ -222,6 +223,7 @@ class ControlLoop:
         self.y_m = np.zeros(6)
         self.y_dot = np.zeros(6)
         self.pressures_pa = np.zeros(14)
+        self._link_counts = np.zeros(len(LINK_ERROR_KINDS), dtype=np.uint32)
         self.volts = np.zeros(6)
         self.dump_open = False
         self.cycles = 0
@@ -740,6 +742,18 @@ class ControlLoop:
                 errors["last"] = f"write: {werr}"
         self.cycles += 1
         return CycleOutput(self.volts, self.dump_open)
+
+    @property
+    def link_error_counts(self) -> np.ndarray | None:
+        """The board link's error counts in telemetry's order (``LINK_ERROR_KINDS``), a buffer
+        rewritten by each call; None for a board without a link (the SIL board)."""
+        counts = getattr(self.board, "link_errors", None)
+        if not counts:
+            return None
+        out = self._link_counts
+        for k, kind in enumerate(LINK_ERROR_KINDS):
+            out[k] = counts.get(kind, 0)
+        return out
 
     @property
     def fault_mask(self) -> int:

@@ -119,7 +119,7 @@ def test_file_layout_matches_the_format(recording_path):
     header = msgpack.unpackb(frames[0], raw=False)
     assert list(header) == ["format", "version", "config_toml", "config_sha256", "meta",
                             "fields", "frame_cycles"]
-    assert header["format"] == "stewartd-telemetry" and header["version"] == 1
+    assert header["format"] == "stewartd-telemetry" and header["version"] == 2
     assert header["fields"] == [[n, w, d] for n, (w, d) in FIELDS.items()]
     assert header["frame_cycles"] == FRAME
     bodies = [msgpack.unpackb(f, raw=False) for f in frames[1:]]
@@ -260,8 +260,30 @@ def test_flipped_byte_in_format_string_is_refused(tmp_path, recording_path):
 
 
 def test_unknown_version_is_refused(tmp_path, recording_path):
-    path = _rewrite(recording_path, tmp_path / "v2.stl", 0, lambda h: h.update(version=2))
-    _refused(path, 0, "version 2")
+    path = _rewrite(recording_path, tmp_path / "v3.stl", 0, lambda h: h.update(version=3))
+    _refused(path, 0, "version 3", "knows versions 1, 2")
+
+
+def test_a_version_1_recording_without_link_errors_still_reads(tmp_path, recording_path, values):
+    """Version 2 added the board link's error counts; a version 1 file is the same format
+    without that field."""
+    def to_v1(frame_map):
+        if "version" in frame_map:
+            frame_map["version"] = 1
+            frame_map["fields"] = [f for f in frame_map["fields"] if f[0] != "link_errors"]
+        else:
+            frame_map["data"].pop("link_errors")
+
+    frames = split_frames(recording_path.read_bytes())
+    for k in range(len(frames)):
+        body = msgpack.unpackb(frames[k], raw=False)
+        to_v1(body)
+        frames[k] = msgpack.packb(body, use_bin_type=True)
+    path = tmp_path / "v1.stl"
+    path.write_bytes(join_frames(frames))
+    rec = read_recording(path)
+    assert "link_errors" not in rec.fields and len(rec) == N_CYCLES
+    np.testing.assert_array_equal(rec.arrays["y_m"], read_recording(recording_path).arrays["y_m"])
 
 
 def test_field_with_wrong_byte_count_is_refused(tmp_path, recording_path):
@@ -432,9 +454,10 @@ def test_export_csv_header_rows_and_values(tmp_path, recording_path, values):
     header, body = rows[0], rows[1:]
     want_header = [c for name in FIELDS for c in column_names(name)]
     assert header == want_header
-    assert len(header) == sum(w for w, _ in FIELDS.values()) == 55
+    assert len(header) == sum(w for w, _ in FIELDS.values()) == 63
     assert header[:3] == ["t_s", "state", "pose_cmd_surge_m"]
-    assert header[-3:] == ["compute_s", "lateness_s", "faults"]
+    assert header[-11:-7] == ["compute_s", "lateness_s", "faults", "link_crc"]
+    assert header[-1] == "link_bus"
     assert len(body) == N_CYCLES
     assert all(len(r) == len(header) for r in body)
     col = 0
@@ -512,7 +535,9 @@ def test_the_daemon_tap_streams_frames_a_recording_reads_back(tmp_path):
     w2, w30 = StreamWriter(tmp_path / "d2.tlm", header2), StreamWriter(tmp_path / "d30.tlm", header30)
     z6 = np.zeros(6)
     for k in range(95):
-        full = tap.store(k * 1e-3, 3, 1e-4, 2e-5, 0, z6 + k, z6, z6, z6, z6, np.zeros(6), np.zeros(14))
+        links = None if k < 50 else np.array([0, 0, k, 0, 0, 1, 0, 0], dtype=np.uint32)
+        full = tap.store(k * 1e-3, 3, 1e-4, 2e-5, 0, z6 + k, z6, z6, z6, z6, np.zeros(6), np.zeros(14),
+                         links)
         assert full == ((k + 1) % block == 0)
         if full:
             w2.write(tap.frame(2))
@@ -525,6 +550,10 @@ def test_the_daemon_tap_streams_frames_a_recording_reads_back(tmp_path):
     np.testing.assert_allclose(r2.arrays["t_s"][:, 0], np.arange(0, 90, 2) * 1e-3)
     np.testing.assert_allclose(r2.arrays["pose_cmd"][:, 0], np.arange(0, 90, 2))
     np.testing.assert_allclose(r30.arrays["t_s"][:, 0], [0.0, 0.03, 0.06])
+    # the link's counts from the cycle a board had them; zeros for a board without a link
+    np.testing.assert_array_equal(r2.arrays["link_errors"][:25], 0)
+    np.testing.assert_array_equal(r2.arrays["link_errors"][25:, 2], np.arange(50, 90, 2))
+    np.testing.assert_array_equal(r2.arrays["link_errors"][25:, 5], 1)
     assert r2.config_toml == "rate = 1\n"
     with pytest.raises(TelemetryValueError, match="cycle count"):
         StreamWriter(tmp_path / "bad.tlm", header30).write({"n": 2, "data": {}})

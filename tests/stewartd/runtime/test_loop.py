@@ -268,3 +268,16 @@ def test_a_board_write_error_latches_board_io_and_the_loop_goes_on(motion_bed):
     assert loop.state is State.FAULT and loop.fault.code == "board_io"
     assert "write failed: serial: command frame not acknowledged" in loop.fault.message
     assert loop.board_errors["write"] == 50 and loop.board_errors["read"] == 0
+
+
+def test_the_link_error_counts_are_the_boards_in_telemetrys_order(motion_bed):
+    from stewartd.interfaces.recording import LINK_ERROR_KINDS
+
+    loop, board = make_loop(motion_bed)
+    assert loop.link_error_counts is None  # the SIL board has no link
+    board.link_errors = {"crc": 3, "timeouts": 7, "bus": 1}  # what a serial or CAN board keeps
+    counts = loop.link_error_counts
+    assert LINK_ERROR_KINDS[0] == "crc" and LINK_ERROR_KINDS[-1] == "bus"
+    assert counts.tolist() == [3, 0, 0, 0, 0, 7, 0, 1]
+    board.link_errors["crc"] = 4
+    assert loop.link_error_counts.tolist()[0] == 4

@@ -1,11 +1,15 @@
 #!/usr/bin/env python3
-"""Tracking over the serial link against tracking in process, at the same sample delay.
+"""Tracking over a board link against tracking in process, at the same rate and sample delay.
 
-Usage: python tools/serial_tracking.py [--config FILE] [--duration S] [--delays 1,2] [--json OUT]
+Usage: python tools/board_tracking.py [--transport serial|slcan] [--config FILE] [--rate-hz HZ]
+                                      [--duration S] [--delays 1,2] [--json OUT]
 
-1. stewartd --backend serial on the realtime clock, its board tools/board-emulator (the SIL
-   plant behind the serial protocol, paced at the rig file's baud rate and USB latency): engage,
-   ``stewartctl run paper-angular``, the run's tracking summary (``status``'s ``last_run``).
+1. stewartd --backend serial (or --backend can --can-interface slcan) on the realtime clock, its
+   board tools/board-emulator (the SIL plant behind the serial protocol paced at the rig file's
+   baud rate and USB latency, or behind the CAN protocol on an SLCAN adapter paced at its
+   bitrate): engage, ``stewartctl run paper-angular``, the run's tracking summary
+   (``status``'s ``last_run``). ``--rate-hz`` sets the loop rate of every run (slcan: 250 Hz
+   by default, what python-can's slcan interface keeps up with).
 2. The same daemon, the same rig file and the same run on the in-process SIL board (lockstep
    clock) with ``sil.ad_delay_samples`` set to each of ``--delays`` (the sample age the link
    budget gives, hal/links.py, and one less).
@@ -50,7 +54,7 @@ def one_run(config: str, sock: str, backend_args: list[str], clock: str, duratio
             ctl(sock, "engage")
             ctl(sock, "wait", "ENGAGED", "--timeout", "120")
         except subprocess.CalledProcessError as err:
-            raise SystemExit(f"serial_tracking: {' '.join(err.cmd[3:])} failed: {err.stderr.strip()}"
+            raise SystemExit(f"board_tracking: {' '.join(err.cmd[3:])} failed: {err.stderr.strip()}"
                              f"; status: {status(sock).get('faults')}") from None
         ctl(sock, "stats", "--reset")
         ctl(sock, "run", "paper-angular", "--duration", str(duration), timeout=duration * 4 + 120)
@@ -80,22 +84,31 @@ def main() -> int:
     ap.add_argument("--config", default="config/motion-bed.toml")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--delays", default="1,2")
+    ap.add_argument("--transport", choices=("serial", "slcan"), default="serial")
+    ap.add_argument("--rate-hz", type=float)
     ap.add_argument("--json")
     args = ap.parse_args()
-    work = Path(tempfile.mkdtemp(prefix="serial-tracking."))
+    work = Path(tempfile.mkdtemp(prefix="board-tracking."))
+    text = (REPO / args.config).read_text()
+    rate = args.rate_hz or (250.0 if args.transport == "slcan" else None)
+    if rate:
+        text = re.sub(r"(?m)^rate_hz = [0-9.]+", f"rate_hz = {rate}", text, count=1)
+    config = work / "rig.toml"
+    config.write_text(text)
     link = str(work / "ttyEMU")
-    emu = subprocess.Popen([PY, str(REPO / "tools/board-emulator"), "--config", args.config,
-                            "--link", link], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    emu = subprocess.Popen([PY, str(REPO / "tools/board-emulator"), "--config", str(config),
+                            "--transport", args.transport, "--link", link], cwd=REPO,
+                           stdout=subprocess.PIPE, text=True)
+    backend = (["--backend", "serial", "--device", link] if args.transport == "serial"
+               else ["--backend", "can", "--can-interface", "slcan", "--device", link])
     try:
         emu.stdout.readline()  # device: ...
         print(emu.stdout.readline().strip(), flush=True)
-        results = {"serial": one_run(args.config, str(work / "s.sock"),
-                                     ["--backend", "serial", "--device", link], "realtime",
-                                     args.duration)}
+        results = {args.transport: one_run(str(config), str(work / "s.sock"), backend, "realtime",
+                                           args.duration)}
     finally:
         emu.terminate()
         emu.wait(10)
-    text = (REPO / args.config).read_text()
     for d in (int(x) for x in args.delays.split(",")):
         cfg = work / f"delay{d}.toml"
         cfg.write_text(re.sub(r"(?m)^ad_delay_samples = \d+", f"ad_delay_samples = {d}", text))
@@ -103,16 +116,16 @@ def main() -> int:
                                              ["--backend", "sil"], "lockstep", args.duration)
     names = list(results)
     table = {name: rows(r) for name, r in results.items()}
-    keys = list(table["serial"] or table[names[-1]])
+    keys = list(table[args.transport] or table[names[-1]])
     print(f"paper-angular, {args.duration:g} s, {args.config}: amplitude error % / phase lag deg")
     print(f"{'':16}" + "".join(f"{n:>24}" for n in names))
     for k in keys:
         cells = "".join(f"{100 * table[n][k][0]:>12.2f} {table[n][k][1]:>10.2f} " if k in table[n]
                         else f"{'-':>24}" for n in names)
         print(f"{k:16}{cells}")
-    be = results["serial"]["board_errors"] or {}
-    lp = results["serial"]["loop"] or {}
-    print(f"serial run: late samples {be.get('late')}, board errors read {be.get('read')} write "
+    be = results[args.transport]["board_errors"] or {}
+    lp = results[args.transport]["loop"] or {}
+    print(f"{args.transport} run: late samples {be.get('late')}, board errors read {be.get('read')} write "
           f"{be.get('write')}, link {be.get('link')}; missed deadlines {lp.get('missed_deadlines')} "
           f"of {lp.get('cycles')} cycles")
     if args.json:
