@@ -19,7 +19,8 @@ sample frames at once. :meth:`read` collects the sample frames of the last trigg
 ``read_timeout_s`` (a read with no trigger outstanding, before the first write, sends one
 itself). Never an old sample: a read that has not all of its frames by then raises
 ``BoardTimeout``, and the frames of a trigger given up on are dropped when they come (counted
-``stale``). A frame repeated within a cycle, a sequence that belongs to no recent trigger, a
+``stale``; before each trigger the receive queue is emptied, so that an old frame cannot pass for
+a new one when the 4-bit sequence comes round). A frame repeated within a cycle, a sequence that belongs to no recent trigger, a
 frame of the wrong length, a status frame with the watchdog or fault bit set, and a bus error
 (a vanished adapter) raise ``BoardIOError``; ``link_errors`` counts each kind. The sample's
 time is the host's clock when its trigger went out (protocol 1 carries no board time).
@@ -135,7 +136,21 @@ class CanBoard(Board):
             self.link_errors["bus"] += 1
             raise BoardIOError(f"can: cannot send on {self.interface} channel {self.channel!r}: {err}") from None
 
+    def _drain(self) -> None:
+        """Before a trigger: what is still in the receive queue belongs to earlier triggers (a
+        read given up on, triggers never read). Status frames are acted on; sample frames are
+        dropped as stale, so that none of them can pass for the new trigger's when the 4-bit
+        sequence comes round again."""
+        msg = self._recv(0.0)
+        while msg is not None:
+            if msg.arbitration_id in self._sample_index:
+                self.link_errors["stale"] += 1
+            else:
+                self._take(msg)
+            msg = self._recv(0.0)
+
     def _trigger(self) -> None:
+        self._drain()
         self._counter = (self._counter + 1) & 0xFF
         self._pending = time.monotonic() - self._t0
         self._got = [False] * len(self._got)

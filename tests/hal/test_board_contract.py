@@ -4,7 +4,10 @@ Backends join the contract by adding one entry to :data:`BACKEND_FACTORIES` belo
 an unconfigured board for a rig, how to let one period of the board's clock pass, that period,
 and (optionally) a probe of what the board really drives (the SIL plant's truth; a hardware
 backend with no DA read-back leaves it ``None`` and the parts of a test that need it are
-skipped). A serial or CAN backend is one more line in that table; nothing else changes.
+skipped). The CAN board joins with its emulator on a python-can virtual bus (``lockstep`` False:
+its time is real, so the timing checks become lower bounds). The serial board does not, yet:
+protocol 1 has no sample request, so it cannot be read while INACTIVE (the loop never does;
+tests/hal/serial covers it against its emulator).
 
 Tests that only make sense for one backend (the SIL board's watchdog) live after the contract
 class and say so in their names.
@@ -12,7 +15,10 @@ class and say so in their names.
 
 from __future__ import annotations
 
+import itertools
 import math
+import threading
+import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -20,7 +26,11 @@ import numpy as np
 import pytest
 
 from hal.base import ADSample, Board, BoardState, BoardStateError, BoardValueError
+from hal.can.board import CanBoard
+from hal.can.emulator import CanBoardEmulator
 from hal.sil.board import SilBoard
+from stewartd.rig.config import load_rig
+from tests.conftest import RIG_FILES
 
 
 class BackendFactory(NamedTuple):
@@ -28,12 +38,40 @@ class BackendFactory(NamedTuple):
 
     make_board: Callable[[Any], Board]  # rig -> a fresh, UNCONFIGURED board
     let_time_pass: Callable[[Board], None]  # one period of the board's clock
-    period_s: float  # the time one let_time_pass() adds to read().time_s
+    period_s: float  # the time one let_time_pass() adds to read().time_s (at least, own clock)
     applied_valves: Callable[[Board], np.ndarray] | None = None  # volts really on the DA
     supply_pa: Callable[[Board], float] | None = None  # true supply pressure
+    lockstep: bool = True  # the board's time moves only with let_time_pass (else: real time)
 
 
 SIL_PERIOD_S = 0.001  # the lockstep control period the SIL board is stepped with
+CAN_RATE_HZ = 100.0  # the CAN board's rig rate here: the contract reads without a write first
+#                     (a trigger and its answer, not the pipeline), from an emulator thread that
+#                     shares this interpreter: 1-4 ms on this machine for 0.6 ms of bus time
+_can_rigs: dict[str, Any] = {}
+_can_channels = itertools.count()
+
+
+class _EmulatedCanBoard(CanBoard):
+    """The CAN board driver with its emulator behind it: a thread serving its own python-can
+    virtual channel, the bus paced at the bitrate (no CAN hardware can run here). Closing the
+    board stops the emulator."""
+
+    def __init__(self, rig):
+        if rig.rig.name not in _can_rigs:
+            _can_rigs[rig.rig.name] = load_rig(RIG_FILES[rig.rig.name], [f"loop.rate_hz={CAN_RATE_HZ}"])
+        rig = _can_rigs[rig.rig.name]
+        channel = f"contract-{next(_can_channels)}"
+        self.emulator = CanBoardEmulator(rig, transport="virtual", channel=channel)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self.emulator.run, args=(self._stop,), daemon=True)
+        self._thread.start()
+        super().__init__(rig, interface="virtual", device=channel)
+
+    def close(self):
+        super().close()
+        self._stop.set()
+        self._thread.join(5)
 
 #: The backends the contract runs against. New backends (serial, CAN) join this table.
 BACKEND_FACTORIES: dict[str, BackendFactory] = {
@@ -43,6 +81,16 @@ BACKEND_FACTORIES: dict[str, BackendFactory] = {
         period_s=SIL_PERIOD_S,
         applied_valves=lambda board: board.plant.truth.valve_v,
         supply_pa=lambda board: board.plant.truth.supply_pa,
+    ),
+    # the board on its own clock: let_time_pass sleeps a period (the command's frames reach
+    # the emulator's DA within it: 0.3 ms on the bus)
+    "can": BackendFactory(
+        make_board=_EmulatedCanBoard,
+        let_time_pass=lambda board: time.sleep(1.0 / CAN_RATE_HZ),
+        period_s=1.0 / CAN_RATE_HZ,
+        applied_valves=lambda board: board.emulator._valves.copy(),
+        supply_pa=lambda board: board.emulator.plant.truth.supply_pa,
+        lockstep=False,
     ),
 }
 
@@ -199,14 +247,23 @@ class TestBoardContract:
     def test_read_time_advances_by_exactly_one_period(self, board_factory, active_board):
         period = board_factory.period_s
         t_prev = active_board.read().time_s
-        # A second read without time passing is the same instant (lockstep clock).
-        assert active_board.read().time_s == t_prev
-        for _ in range(20):
+        if board_factory.lockstep:
+            # A second read without time passing is the same instant (lockstep clock).
+            assert active_board.read().time_s == t_prev
+        for k in range(20):
             active_board.write(np.zeros(6))
             board_factory.let_time_pass(active_board)
             t = active_board.read().time_s
-            # 1e-12 s: the clock is a sum of float64 substeps, rounding is ~1e-16 s per period.
-            assert abs((t - t_prev) - period) < 1e-12
+            if board_factory.lockstep:
+                # 1e-12 s: the clock is a sum of float64 substeps, rounding ~1e-16 s a period.
+                assert abs((t - t_prev) - period) < 1e-12
+            elif k > 0:
+                # a board on its own clock: its sample times are its triggers', one per write
+                # and a period slept between writes (a sleep never ends early); how much more
+                # is this machine's scheduling, not the contract's
+                assert t - t_prev >= period * (1 - 1e-9), (t, t_prev)
+            else:
+                assert t > t_prev  # the first read's own trigger, then the first write's
             t_prev = t
 
     def test_ad_values_are_quantised_to_the_ad_step(self, board_factory, active_board, rig):
