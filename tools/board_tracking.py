@@ -10,12 +10,14 @@ Usage: python tools/board_tracking.py [--transport serial|slcan] [--config FILE]
    bitrate): engage, ``stewartctl run paper-angular``, the run's tracking summary
    (``status``'s ``last_run``). ``--rate-hz`` sets the loop rate of every run (slcan: 250 Hz
    by default, what python-can's slcan interface keeps up with).
-2. The same daemon, the same rig file and the same run on the in-process SIL board (lockstep
-   clock) with ``sil.ad_delay_samples`` set to each of ``--delays`` (the sample age the link
-   budget gives, hal/links.py, and one less).
+2. The same daemon and run on the in-process SIL board on the realtime clock (the loop's missed
+   deadlines and lateness beside the link's), and on the lockstep clock with
+   ``sil.ad_delay_samples`` set to each of ``--delays`` (the sample age the link budget gives,
+   hal/links.py, and one less).
 
-Prints amplitude error and phase lag per axis and frequency for each, and the serial run's
-late samples and missed deadlines.
+Prints amplitude error and phase lag per axis and frequency for each, the link run's late
+samples and link errors, and the missed deadlines, compute time and lateness of both realtime
+runs.
 """
 
 from __future__ import annotations
@@ -109,6 +111,12 @@ def main() -> int:
     finally:
         emu.terminate()
         emu.wait(10)
+    # the SIL board on the realtime clock at the link's delay: the loop's timing beside the link's
+    cfg = work / "sil-realtime.toml"
+    cfg.write_text(re.sub(r"(?m)^ad_delay_samples = \d+",
+                          f"ad_delay_samples = {1 if args.transport == 'slcan' else 2}", text))
+    results["sil, realtime"] = one_run(str(cfg), str(work / "rt.sock"), ["--backend", "sil"],
+                                       "realtime", args.duration)
     for d in (int(x) for x in args.delays.split(",")):
         cfg = work / f"delay{d}.toml"
         cfg.write_text(re.sub(r"(?m)^ad_delay_samples = \d+", f"ad_delay_samples = {d}", text))
@@ -124,10 +132,14 @@ def main() -> int:
                         else f"{'-':>24}" for n in names)
         print(f"{k:16}{cells}")
     be = results[args.transport]["board_errors"] or {}
-    lp = results[args.transport]["loop"] or {}
     print(f"{args.transport} run: late samples {be.get('late')}, board errors read {be.get('read')} write "
-          f"{be.get('write')}, link {be.get('link')}; missed deadlines {lp.get('missed_deadlines')} "
-          f"of {lp.get('cycles')} cycles")
+          f"{be.get('write')}, link {be.get('link')}")
+    for name in (args.transport, "sil, realtime"):
+        lp = results[name]["loop"] or {}
+        print(f"{name} (realtime clock): missed deadlines {lp.get('missed_deadlines')} of "
+              f"{lp.get('cycles')} cycles, compute p50 / p99 {1e6 * (lp.get('compute_p50_s') or 0):.0f} / "
+              f"{1e6 * (lp.get('compute_p99_s') or 0):.0f} us, lateness p99 "
+              f"{1e6 * (lp.get('lateness_p99_s') or 0):.0f} us")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
