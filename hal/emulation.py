@@ -45,7 +45,7 @@ def parse_fault(text: str) -> LinkFault:
 class EmulatedBoard:
     """The plant, the watchdog, the faults and the event queue of one emulated board."""
 
-    def __init__(self, rig, *, seed: int = 0, faults=(), plant_overrides=None):
+    def __init__(self, rig, *, seed: int = 0, faults=(), plant_overrides=None, initial_pose=None):
         from hal.sil.plant import HydraulicPlant
 
         self.rig = rig
@@ -56,7 +56,7 @@ class EmulatedBoard:
         self._da_lo, self._da_step = io.da_range_v[0], io.da_step_v
         self.period_s = 1.0 / rig.loop.rate_hz
         self.watchdog_s = io.watchdog_s
-        self.plant = HydraulicPlant(rig, seed=seed, overrides=plant_overrides)
+        self.plant = HydraulicPlant(rig, seed=seed, overrides=plant_overrides, initial_pose=initial_pose)
         self._events: list[tuple[float, int, str, object]] = []  # (due, order, kind, data)
         self._order = 0
         self._valves = self.plant.null_bias_v()

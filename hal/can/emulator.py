@@ -51,8 +51,10 @@ class CanBoardEmulator(EmulatedBoard):
 
     def __init__(self, rig, *, transport: str = "virtual", channel: str = "stewartd-emulator",
                  seed: int = 0, bitrate: int | None = None, faults=(),
-                 identity: str = "emul", link: str | None = None, plant_overrides=None):
-        super().__init__(rig, seed=seed, faults=faults, plant_overrides=plant_overrides)
+                 identity: str = "emul", link: str | None = None, plant_overrides=None,
+                 initial_pose=None):
+        super().__init__(rig, seed=seed, faults=faults, plant_overrides=plant_overrides,
+                         initial_pose=initial_pose)
         c = rig.board.can
         self.bitrate = bitrate or c.bitrate
         self.ids = p.Ids.of(c.base_id, self.channels)

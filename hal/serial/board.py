@@ -7,6 +7,9 @@ count the rig's layout, else the board is refused naming what was expected and w
 The exchange is pipelined (``hal.links``): each :meth:`write` sends a command frame, on which
 the board takes a sample and sends it; :meth:`read` returns the newest sample that has arrived,
 waiting at most ``read_timeout_s`` (half a period) for one newer than the last it returned.
+With no command out, while INACTIVE or before the first command since the board was opened
+(``reset``'s reopen), a read asks for a sample with a command at null whose enable bit is clear
+(the valves are at null then anyway); once a command is in force a read never sends one.
 Never an old sample twice: a read with nothing new by then raises ``BoardTimeout``. A CRC or
 framing error, a sequence number that skips, repeats or goes back, a frame that makes no sense,
 the board's own watchdog flag and a vanished device raise ``BoardIOError`` with what happened;
@@ -24,7 +27,7 @@ import time
 
 import numpy as np
 
-from hal.base import Board, BoardIOError, BoardTimeout
+from hal.base import Board, BoardIOError, BoardState, BoardTimeout
 from hal.serial import protocol as p
 
 HELLO_TIMEOUT_S = 0.5
@@ -67,6 +70,9 @@ class SerialBoard(Board):
         self._last_seq: int | None = None
         self._newest: p.Sample | None = None
         self._fresh = False
+        self._outstanding = False  # a command is out whose sample has not been read
+        self._commanded = False  # a command has been written since the board was opened
+        self._null_codes = [int(round((0.0 - self._da_lo_v) / self._da_step))] * 6
 
     # -- hooks -----------------------------------------------------------------------------
 
@@ -103,6 +109,7 @@ class SerialBoard(Board):
         self.identity = hello.identity
         self._last_seq = None
         self._newest = None
+        self._outstanding = self._commanded = False
 
     def _reopen(self) -> None:
         self._close()
@@ -169,6 +176,13 @@ class SerialBoard(Board):
         self._fresh = True
 
     def _read(self):
+        if not self._outstanding and (self.state is BoardState.INACTIVE or not self._commanded):
+            # nothing asked for a sample: while INACTIVE, or before the first command since
+            # the board was opened (the valves are at null then), a command at null with the
+            # enable bit clear asks for one; never once a command is in force
+            self._seq_out = (self._seq_out + 1) & 0xFFFF
+            self._send(p.encode_command(self._seq_out, 0, self._null_codes))
+            self._outstanding = True
         deadline = time.monotonic() + self.read_timeout_s
         while True:
             for body in self._receive(0.0 if self._fresh else deadline - time.monotonic()):
@@ -180,6 +194,7 @@ class SerialBoard(Board):
                 raise BoardTimeout(f"serial: no new sample from {self.device} within "
                                    f"{self.read_timeout_s * 1e3:.2f} ms")
         self._fresh = False
+        self._outstanding = False
         s = self._newest
         volts = self._ad_lo + self._ad_step * np.asarray(s.codes, dtype=float)
         return s.board_time_us * 1e-6, volts
@@ -189,6 +204,7 @@ class SerialBoard(Board):
         flags = p.FLAG_ENABLE | (p.FLAG_DUMP if dump_open else 0)
         self._seq_out = (self._seq_out + 1) & 0xFFFF
         self._send(p.encode_command(self._seq_out, flags, codes.astype(int).tolist()))
+        self._outstanding = self._commanded = True
 
     def _send(self, data: bytes) -> None:
         try:

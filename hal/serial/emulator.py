@@ -42,8 +42,9 @@ class BoardEmulator(EmulatedBoard):
 
     def __init__(self, rig, *, seed: int = 0, baud_rate: int | None = None,
                  usb_latency_s: float = 0.0, faults=(), identity: str = "stewartd board emulator",
-                 link: str | None = None, plant_overrides=None):
-        super().__init__(rig, seed=seed, faults=faults, plant_overrides=plant_overrides)
+                 link: str | None = None, plant_overrides=None, initial_pose=None):
+        super().__init__(rig, seed=seed, faults=faults, plant_overrides=plant_overrides,
+                         initial_pose=initial_pose)
         self.baud_rate = baud_rate or rig.board.serial.baud_rate
         self.usb_latency_s = float(usb_latency_s)
         self.identity = identity
@@ -95,7 +96,7 @@ class BoardEmulator(EmulatedBoard):
         self._seq = (self._seq + 1) & 0xFFFF
         seq = (self._seq - 1) & 0xFFFF if self._fault("repeat", t) else self._seq
         flags = p.FLAG_WATCHDOG if self._watchdog else 0
-        frame = p.encode_sample(seq, flags, int(self.plant.time_s * 1e6), self._codes())
+        frame = p.encode_sample(seq, flags, int(t * 1e6) & 0xFFFFFFFF, self._codes())  # its clock, in us
         if self._fault("corrupt", t):
             frame = frame[:3] + bytes([frame[3] ^ 0x5A or 0x01]) + frame[4:]
         self.samples += 1

@@ -4,10 +4,9 @@ Backends join the contract by adding one entry to :data:`BACKEND_FACTORIES` belo
 an unconfigured board for a rig, how to let one period of the board's clock pass, that period,
 and (optionally) a probe of what the board really drives (the SIL plant's truth; a hardware
 backend with no DA read-back leaves it ``None`` and the parts of a test that need it are
-skipped). The CAN board joins with its emulator on a python-can virtual bus (``lockstep`` False:
-its time is real, so the timing checks become lower bounds). The serial board does not, yet:
-protocol 1 has no sample request, so it cannot be read while INACTIVE (the loop never does;
-tests/hal/serial covers it against its emulator).
+skipped). The CAN and serial boards join with their emulators (a python-can virtual bus, a
+real pseudo-terminal) in a thread: ``lockstep`` False, their time is real, so the timing checks
+become lower bounds.
 
 Tests that only make sense for one backend (the SIL board's watchdog) live after the contract
 class and say so in their names.
@@ -28,6 +27,8 @@ import pytest
 from hal.base import ADSample, Board, BoardState, BoardStateError, BoardValueError
 from hal.can.board import CanBoard
 from hal.can.emulator import CanBoardEmulator
+from hal.serial.board import SerialBoard
+from hal.serial.emulator import BoardEmulator
 from hal.sil.board import SilBoard
 from stewartd.rig.config import load_rig
 from tests.conftest import RIG_FILES
@@ -45,33 +46,67 @@ class BackendFactory(NamedTuple):
 
 
 SIL_PERIOD_S = 0.001  # the lockstep control period the SIL board is stepped with
-CAN_RATE_HZ = 100.0  # the CAN board's rig rate here: the contract reads without a write first
-#                     (a trigger and its answer, not the pipeline), from an emulator thread that
-#                     shares this interpreter: 1-4 ms on this machine for 0.6 ms of bus time
-_can_rigs: dict[str, Any] = {}
-_can_channels = itertools.count()
+OWN_CLOCK_RATE_HZ = 100.0  # the rig rate of the boards on their own clock here: the contract
+#                     reads without a write first (a request and its answer, not the pipeline),
+#                     from an emulator thread that shares this interpreter: 1-4 ms on this
+#                     machine for 0.6 ms of wire or bus time
+_slow_rigs: dict[str, Any] = {}
+_channels = itertools.count()
 
 
-class _EmulatedCanBoard(CanBoard):
-    """The CAN board driver with its emulator behind it: a thread serving its own python-can
-    virtual channel, the bus paced at the bitrate (no CAN hardware can run here). Closing the
-    board stops the emulator."""
+def _slow(rig):
+    if rig.rig.name not in _slow_rigs:
+        _slow_rigs[rig.rig.name] = load_rig(RIG_FILES[rig.rig.name], [f"loop.rate_hz={OWN_CLOCK_RATE_HZ}"])
+    return _slow_rigs[rig.rig.name]
 
-    def __init__(self, rig):
-        if rig.rig.name not in _can_rigs:
-            _can_rigs[rig.rig.name] = load_rig(RIG_FILES[rig.rig.name], [f"loop.rate_hz={CAN_RATE_HZ}"])
-        rig = _can_rigs[rig.rig.name]
-        channel = f"contract-{next(_can_channels)}"
-        self.emulator = CanBoardEmulator(rig, transport="virtual", channel=channel)
+
+class _Emulated:
+    """A hardware board's driver with its emulator behind it, a thread of this process (no
+    hardware can run here); closing the board stops the emulator."""
+
+    def _start(self, emulator):
+        self.emulator = emulator
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self.emulator.run, args=(self._stop,), daemon=True)
+        self._thread = threading.Thread(target=emulator.run, args=(self._stop,), daemon=True)
         self._thread.start()
-        super().__init__(rig, interface="virtual", device=channel)
 
     def close(self):
         super().close()
         self._stop.set()
         self._thread.join(5)
+
+
+class _EmulatedCanBoard(_Emulated, CanBoard):
+    """The CAN driver on a python-can virtual channel of its own, the bus paced at its bitrate."""
+
+    def __init__(self, rig):
+        rig = _slow(rig)
+        channel = f"contract-{next(_channels)}"
+        self._start(CanBoardEmulator(rig, transport="virtual", channel=channel))
+        super().__init__(rig, interface="virtual", device=channel)
+
+
+class _EmulatedSerialBoard(_Emulated, SerialBoard):
+    """The serial driver on a real pseudo-terminal, the line paced at its baud rate."""
+
+    def __init__(self, rig):
+        rig = _slow(rig)
+        self._start(BoardEmulator(rig))
+        super().__init__(rig, device=self.emulator.device)
+
+
+def _own_clock(cls) -> BackendFactory:
+    """A board on its own clock: let_time_pass sleeps a period (a command reaches the
+    emulator's DA within it: 0.3-0.5 ms on the bus or the line)."""
+    return BackendFactory(
+        make_board=cls,
+        let_time_pass=lambda board: time.sleep(1.0 / OWN_CLOCK_RATE_HZ),
+        period_s=1.0 / OWN_CLOCK_RATE_HZ,
+        applied_valves=lambda board: board.emulator._valves.copy(),
+        supply_pa=lambda board: board.emulator.plant.truth.supply_pa,
+        lockstep=False,
+    )
+
 
 #: The backends the contract runs against. New backends (serial, CAN) join this table.
 BACKEND_FACTORIES: dict[str, BackendFactory] = {
@@ -82,16 +117,8 @@ BACKEND_FACTORIES: dict[str, BackendFactory] = {
         applied_valves=lambda board: board.plant.truth.valve_v,
         supply_pa=lambda board: board.plant.truth.supply_pa,
     ),
-    # the board on its own clock: let_time_pass sleeps a period (the command's frames reach
-    # the emulator's DA within it: 0.3 ms on the bus)
-    "can": BackendFactory(
-        make_board=_EmulatedCanBoard,
-        let_time_pass=lambda board: time.sleep(1.0 / CAN_RATE_HZ),
-        period_s=1.0 / CAN_RATE_HZ,
-        applied_valves=lambda board: board.emulator._valves.copy(),
-        supply_pa=lambda board: board.emulator.plant.truth.supply_pa,
-        lockstep=False,
-    ),
+    "can": _own_clock(_EmulatedCanBoard),
+    "serial": _own_clock(_EmulatedSerialBoard),
 }
 
 # A non-zero command inside the DA range, away from the rails, different on every leg.
@@ -258,10 +285,12 @@ class TestBoardContract:
                 # 1e-12 s: the clock is a sum of float64 substeps, rounding ~1e-16 s a period.
                 assert abs((t - t_prev) - period) < 1e-12
             elif k > 0:
-                # a board on its own clock: its sample times are its triggers', one per write
-                # and a period slept between writes (a sleep never ends early); how much more
-                # is this machine's scheduling, not the contract's
-                assert t - t_prev >= period * (1 - 1e-9), (t, t_prev)
+                # a board on its own clock samples on each write's request (a CAN trigger, a
+                # serial command), within read_timeout_s of it or the read would have timed
+                # out, and a period is slept between writes (a sleep never ends early): so at
+                # least a period less that window apart; how much more is this machine's
+                # scheduling, not the contract's
+                assert t - t_prev >= period - active_board.read_timeout_s, (t, t_prev)
             else:
                 assert t > t_prev  # the first read's own trigger, then the first write's
             t_prev = t
