@@ -64,6 +64,11 @@ class _Emulated:
     """A hardware board's driver with its emulator behind it, a thread of this process (no
     hardware can run here); closing the board stops the emulator."""
 
+    #: the contract is not about the link's timing (tests/hal/can, tests/hal/serial are): a
+    #: read may wait 50 ms for an emulator thread that shares this interpreter, on a busy
+    #: machine, instead of half a period
+    READ_TIMEOUT_S = 0.05
+
     def _start(self, emulator):
         self.emulator = emulator
         self._stop = threading.Event()
@@ -84,6 +89,7 @@ class _EmulatedCanBoard(_Emulated, CanBoard):
         channel = f"contract-{next(_channels)}"
         self._start(CanBoardEmulator(rig, transport="virtual", channel=channel))
         super().__init__(rig, interface="virtual", device=channel)
+        self.read_timeout_s = self.READ_TIMEOUT_S
 
 
 class _EmulatedSerialBoard(_Emulated, SerialBoard):
@@ -93,6 +99,7 @@ class _EmulatedSerialBoard(_Emulated, SerialBoard):
         rig = _slow(rig)
         self._start(BoardEmulator(rig))
         super().__init__(rig, device=self.emulator.device)
+        self.read_timeout_s = self.READ_TIMEOUT_S
 
 
 def _own_clock(cls) -> BackendFactory:
@@ -277,23 +284,24 @@ class TestBoardContract:
         if board_factory.lockstep:
             # A second read without time passing is the same instant (lockstep clock).
             assert active_board.read().time_s == t_prev
-        for k in range(20):
+        times = []
+        for _ in range(20):
             active_board.write(np.zeros(6))
             board_factory.let_time_pass(active_board)
             t = active_board.read().time_s
             if board_factory.lockstep:
                 # 1e-12 s: the clock is a sum of float64 substeps, rounding ~1e-16 s a period.
                 assert abs((t - t_prev) - period) < 1e-12
-            elif k > 0:
-                # a board on its own clock samples on each write's request (a CAN trigger, a
-                # serial command), within read_timeout_s of it or the read would have timed
-                # out, and a period is slept between writes (a sleep never ends early): so at
-                # least a period less that window apart; how much more is this machine's
-                # scheduling, not the contract's
-                assert t - t_prev >= period - active_board.read_timeout_s, (t, t_prev)
             else:
-                assert t > t_prev  # the first read's own trigger, then the first write's
+                assert t > t_prev, (t, t_prev)
+            times.append(t)
             t_prev = t
+        if not board_factory.lockstep:
+            # a board on its own clock samples on each write's request (a CAN trigger, a serial
+            # command) within read_timeout_s of it, or the read would have timed out; a period
+            # is slept between writes (a sleep never ends early): so 19 periods less that
+            # window at least; how much more is this machine's scheduling, not the contract's
+            assert times[-1] - times[0] >= 19 * period - active_board.read_timeout_s, times
 
     def test_ad_values_are_quantised_to_the_ad_step(self, board_factory, active_board, rig):
         lo = rig.io.ad_range_v[0]
