@@ -150,6 +150,50 @@ def _sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _characterise(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from stewartd.runtime.characterise import CharacterisationError, run, write_report
+    from stewartd.studies.characterisation import DOFS
+
+    rig = _load(args.config, args.set)
+    if rig is None:
+        return 1
+    axes = tuple(args.axes.split(",")) if args.axes else DOFS
+    unknown = [a for a in axes if a not in DOFS]
+    if unknown:
+        print(f"stewartctl characterise: --axes {', '.join(unknown)}: expected some of "
+              f"{', '.join(DOFS)}", file=sys.stderr)
+        return 2
+    console = Console(stderr=True)
+    columns = (TextColumn("{task.description:28s}"), BarColumn(), TextColumn("{task.percentage:3.0f} %"),
+               TimeElapsedColumn())
+    try:
+        with Progress(*columns, console=console, disable=not console.is_terminal) as bar:
+            task = bar.add_task("starting", total=1.0)
+            report = run(rig, args.controller, dofs=axes, quick=args.quick, seed=args.seed,
+                         config_text=Path(args.config).read_text(encoding="utf-8"),
+                         progress=lambda what, done: bar.update(task, description=what, completed=done))
+            bar.update(task, completed=1.0)
+    except (CharacterisationError, ValueError) as err:
+        print(f"stewartctl characterise: {err}", file=sys.stderr)
+        return 1
+    written = write_report(report, args.report)
+    for dof, bw in report["bandwidth_minus_3db_hz"].items():
+        e = report["dofs"][dof]["describing_function"]
+        df = next(iter(e.values()))
+        print(f"{dof:6s} -3 dB {bw if bw is None else round(bw, 2)} Hz, -90 deg "
+              f"{df.get('minus_90deg_hz') and round(df['minus_90deg_hz'], 2)} Hz, phase at 1 Hz "
+              f"{df.get('phase_at_1hz_deg') and round(df['phase_at_1hz_deg'], 1)} deg")
+    if report["faults"]:
+        print(f"{len(report['faults'])} test(s) ended by a fault (report.md lists them)")
+    print(f"report: {', '.join(str(p) for p in written)}")
+    return 0
+
+
 def axis_line(axis: str, m: dict) -> str:
     """One axis of a tracking summary: amplitude error and phase lag per frequency, RMS."""
     k, u = (1.0, "deg") if m["unit"] == "deg" else (1e3, "mm")
@@ -779,6 +823,20 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--unsupervised", action="store_true",
                      help="studies only: no supervisor faults, so an unstable setting runs to the end")
     sim.set_defaults(func=_sim)
+    chz = sub.add_parser("characterise", help="motion-system characterisation on the SIL plant "
+                         "(describing function, excursion, linearity, noise, hysteresis, ...)")
+    chz.add_argument("--config", required=True, help="rig configuration (TOML)")
+    chz.add_argument("--controller", help="pd, robust-lyapunov or robust-geometric "
+                     "(default: controller.name of the config)")
+    chz.add_argument("--axes", help="comma-separated DOFs (default: all six)")
+    chz.add_argument("--quick", action="store_true",
+                     help="fewer frequencies, one level, shorter tests: minutes, for CI")
+    chz.add_argument("--seed", type=int, default=0)
+    chz.add_argument("--report", required=True, metavar="DIR",
+                     help="where report.md, report.json and the Bode plots go")
+    chz.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                     help="override a config value (repeatable)")
+    chz.set_defaults(func=_characterise)
     # --socket and --timeout after the command too (`stewartctl status --socket P`); given
     # there, they win over the ones before it
     for name, p in sub.choices.items():
