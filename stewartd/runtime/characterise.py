@@ -337,11 +337,14 @@ def run(rig, controller: str | None = None, *, dofs=ch.DOFS, quick: bool = False
             target = (0.15 if quick else 0.3) * lim.position
             ends = []
             for _ in range(2 if quick else 3):
-                _move(bench, k, 0.0, target, lim)
-                trace = bench.stream(lambda t, target=target, k=k: _at(k, target), 0.5)
-                if trace.fault is None and len(trace.t_s):
+                fault = _move(bench, k, 0.0, target, lim)
+                trace = None if fault else bench.stream(lambda t, target=target, k=k: _at(k, target), 0.5)
+                fault = fault or trace.fault
+                if fault is None:
                     ends.append(float(trace.pose[-1, k]))
-                _move(bench, k, target, 0.0, lim)
+                    fault = _move(bench, k, target, 0.0, lim)
+                if fault is not None:  # the rig is back at neutral: the next move starts there
+                    report["faults"].append({"test": f"repeatability {dof}", **fault})
             tick(f"{dof} repeatability")
             entry["repeatability"] = {"target": target, "ends": ends,
                                       "spread": (max(ends) - min(ends)) if len(ends) > 1 else None}
@@ -393,13 +396,16 @@ def _excursion(bench: Bench, k: int, lim: ch.DofLimits, quick: bool) -> dict:
             target -= 0.05 * lim.position
     reached = []
     for sign in (1.0, -1.0):
-        _move(bench, k, 0.0, sign * target, lim)
-        trace = bench.stream(lambda t, v=sign * target: _at(k, v), 0.5)
-        if trace.fault is not None:
-            out["fault"] = trace.fault
+        # a fault ends this part: the rig is back at neutral, not where the next move starts
+        fault = _move(bench, k, 0.0, sign * target, lim)
+        trace = None if fault else bench.stream(lambda t, v=sign * target: _at(k, v), 0.5)
+        fault = fault or trace.fault
+        if fault is None:
+            reached.append(float(np.abs(trace.pose[:, k]).max()))
+            fault = _move(bench, k, sign * target, 0.0, lim)
+        if fault is not None:
+            out["fault"] = fault
             break
-        reached.append(float(np.abs(trace.pose[:, k]).max()))
-        _move(bench, k, sign * target, 0.0, lim)
     out["position_commanded"] = target
     out["position_reached"] = min(reached) if len(reached) == 2 else None
     # velocity at 0.5 Hz (inside every law's bandwidth), acceleration where the limits bind
@@ -429,20 +435,20 @@ def _at(k: int, value: float) -> np.ndarray:
     return p
 
 
-def _move(bench: Bench, k: int, a: float, b: float, lim: ch.DofLimits) -> None:
+def _move(bench: Bench, k: int, a: float, b: float, lim: ch.DofLimits) -> dict | None:
     """A quintic from ``a`` to ``b`` on DOF ``k``, streamed, within a quarter of the rate
     limits (a stream has no preview: the platform lags it, and a setpoint further than half the
     supervisor's divergence limit from the measured pose is refused)."""
     d = abs(b - a)
     if d == 0:
-        return
+        return None
     duration = max(1.875 * d / (0.25 * lim.velocity), math.sqrt(5.774 * d / (0.25 * lim.acceleration)), 0.2)
 
     def pose_at(t):
         s = min(1.0, t / duration)
         return _at(k, a + (b - a) * s**3 * (10 - 15 * s + 6 * s * s))
 
-    bench.stream(pose_at, duration + bench.dt_s)
+    return bench.stream(pose_at, duration + bench.dt_s).fault
 
 
 def _return_to_neutral(bench: Bench, k: int, value: float) -> None:
