@@ -12,9 +12,13 @@ each kind does is the transport's.
 from __future__ import annotations
 
 import heapq
+import os
+import tty
 from dataclasses import dataclass
 
 import numpy as np
+
+from hal.codes import Codes
 
 FAULT_KINDS = ("corrupt", "drop", "repeat", "stall", "unplug")
 
@@ -51,12 +55,13 @@ class EmulatedBoard:
         self.rig = rig
         self.faults = tuple(faults)
         self.channels = rig.channel_layout.count
+        self._conv = Codes(rig.io)
         io = rig.io
-        self._ad_lo, self._ad_step, self._ad_max = io.ad_range_v[0], io.ad_step_v, 2**io.ad_bits - 1
-        self._da_lo, self._da_step = io.da_range_v[0], io.da_step_v
         self.period_s = 1.0 / rig.loop.rate_hz
         self.watchdog_s = io.watchdog_s
         self.plant = HydraulicPlant(rig, seed=seed, overrides=plant_overrides, initial_pose=initial_pose)
+        self.master = self._slave = -1  # a pseudo-terminal's fds, if the transport has one
+        self.link: str | None = None
         self._events: list[tuple[float, int, str, object]] = []  # (due, order, kind, data)
         self._order = 0
         self._valves = self.plant.null_bias_v()
@@ -69,6 +74,35 @@ class EmulatedBoard:
         #: (last command, valves nulled) board times of each watchdog trip
         self.watchdog_events: list[tuple[float, float]] = []
         self.on_watchdog = None  # called with the same two times
+
+    def _open_pty(self, link: str | None) -> None:
+        """The board's side of a pseudo-terminal (``master``), raw; ``device`` is the path the
+        host opens, ``link`` (optional) a symlink made to it."""
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # the host's pyserial sets raw mode too; no echo before it does
+        self.device = os.ttyname(self._slave)
+        if link:
+            try:
+                os.unlink(link)
+            except FileNotFoundError:
+                pass
+            os.symlink(self.device, link)
+
+    def _close_pty(self) -> None:
+        """Close the pseudo-terminal (the host reads EIO: the device is gone) and remove the
+        link."""
+        for fd in (self.master, self._slave):
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self.master = self._slave = -1
+        if self.link:
+            try:
+                os.unlink(self.link)
+            except OSError:
+                pass
 
     def _at(self, due: float, kind: str, data=None) -> None:
         self._order += 1
@@ -91,16 +125,14 @@ class EmulatedBoard:
         return any(f.kind == kind and f.active(t) for f in self.faults)
 
     def _codes(self) -> list[int]:
-        volts = self.plant.read()
-        codes = np.clip(np.rint((volts - self._ad_lo) / self._ad_step), 0, self._ad_max)
-        return codes.astype(int).tolist()
+        return self._conv.ad_codes(self.plant.read())
 
     def _command(self, t: float, codes, dump: bool) -> None:
         """A command taken at board time ``t``: the valves from now, the watchdog re-armed."""
         self.commands += 1
         self._last_command_t = t
         self._watchdog = False
-        self._valves = self._da_lo + self._da_step * np.asarray(codes, dtype=float)
+        self._valves = self._conv.da_volts(codes)
         self._dump = bool(dump)
 
     def _watchdog_tripped(self, last_command_t: float, t: float) -> None:

@@ -34,6 +34,7 @@ import numpy as np
 
 from hal.base import Board, BoardIOError, BoardTimeout
 from hal.can import protocol as p
+from hal.codes import Codes
 
 HELLO_TIMEOUT_S = 0.5
 #: a frame whose sequence is one of this many triggers before the current one is late, not wrong
@@ -54,10 +55,7 @@ class CanBoard(Board):
         self._bus_options = dict(bus_options or {})
         if self.interface == "slcan":
             self._bus_options.setdefault("sleep_after_open", c.sleep_after_open_s)
-        io = rig.io
-        self._ad_lo, self._ad_step = io.ad_range_v[0], io.ad_step_v
-        self._da_lo_v, self._da_step = io.da_range_v[0], io.da_step_v
-        self._da_max = 2**io.da_bits - 1
+        self._conv = Codes(rig.io)
         self.identity: str | None = None
         self.link_errors = {"framing": 0, "sequence": 0, "repeated": 0, "stale": 0,
                             "timeouts": 0, "watchdog": 0, "bus": 0}
@@ -96,10 +94,6 @@ class CanBoard(Board):
                 f"speaks protocol {hello.version} with {hello.channels} AD channels; expected "
                 f"{expected} (io.ad_channels, board.can.base_id)")
         self.identity = hello.identity
-
-    def _reopen(self) -> None:
-        self._close()
-        self._open()
 
     def _wait_hello(self) -> p.Hello:
         deadline = time.monotonic() + HELLO_TIMEOUT_S
@@ -153,7 +147,7 @@ class CanBoard(Board):
         self._drain()
         self._counter = (self._counter + 1) & 0xFF
         self._pending = time.monotonic() - self._t0
-        self._got = [False] * len(self._got)
+        self._got[:] = [False] * len(self._got)  # in place: a read holds it
         self._send(self.ids.trigger, p.encode_trigger(self._counter))
 
     def _take(self, msg) -> None:
@@ -200,16 +194,13 @@ class CanBoard(Board):
         if self._pending is None:
             self._trigger()  # no write since the last read (INACTIVE, the first read)
         deadline = time.monotonic() + self.read_timeout_s
-        got = self._got
+        got = self._got  # (the trigger's: _take fills it in)
         while not all(got):
             left = deadline - time.monotonic()
             msg = self._recv(max(0.0, left))
             if msg is not None:
                 self._take(msg)
-                got = self._got
-                if left > 0.0 or all(got):
-                    continue
-            if left <= 0.0:
+            if left <= 0.0 and not all(got):
                 self.link_errors["timeouts"] += 1
                 self._pending = None
                 missing = [k for k, g in enumerate(got) if not g]
@@ -217,13 +208,11 @@ class CanBoard(Board):
                                    f"in within {self.read_timeout_s * 1e3:.2f} ms")
         t = self._pending
         self._pending = None
-        self._got = [False] * len(got)
-        return t, self._ad_lo + self._ad_step * self._codes
+        return t, self._conv.ad_volts(self._codes)
 
     def _write(self, valve_v, dump_open):
-        codes = np.clip(np.rint((valve_v - self._da_lo_v) / self._da_step), 0, self._da_max)
         flags = p.FLAG_ENABLE | (p.FLAG_DUMP if dump_open else 0)
-        first, second = p.encode_command(self._counter, flags, codes.astype(int).tolist())
+        first, second = p.encode_command(self._counter, flags, self._conv.da_codes(valve_v))
         self._send(self.ids.command1, first)
         self._send(self.ids.command2, second)
         self._trigger()

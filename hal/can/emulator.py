@@ -35,7 +35,6 @@ import os
 import select
 import threading
 import time
-import tty
 
 from hal.can import protocol as p
 from hal.emulation import EmulatedBoard
@@ -70,21 +69,12 @@ class CanBoardEmulator(EmulatedBoard):
 
             self.device = channel
             self._bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-            self.master = self._slave = -1
             self.open = True
         elif transport == "slcan":
             self._bus = None
-            self.master, self._slave = os.openpty()
-            tty.setraw(self._slave)
-            self.device = os.ttyname(self._slave)
+            self._open_pty(link)
             self._line = bytearray()
             self.open = False
-            if link:
-                try:
-                    os.unlink(link)
-                except FileNotFoundError:
-                    pass
-                os.symlink(self.device, link)
         else:
             raise ValueError(f"transport {transport!r}: virtual or slcan")
 
@@ -246,15 +236,4 @@ class CanBoardEmulator(EmulatedBoard):
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
-        for fd in (self.master, self._slave):
-            if fd >= 0:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-        self.master = self._slave = -1
-        if self.link:
-            try:
-                os.unlink(self.link)
-            except OSError:
-                pass
+        self._close_pty()

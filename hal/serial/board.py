@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from hal.base import Board, BoardIOError, BoardState, BoardTimeout
+from hal.codes import Codes
 from hal.serial import protocol as p
 
 HELLO_TIMEOUT_S = 0.5
@@ -58,10 +59,7 @@ class SerialBoard(Board):
         s = rig.board.serial
         self.device = device or s.device
         self.baud_rate = baud_rate or s.baud_rate
-        io = rig.io
-        self._ad_lo, self._ad_step = io.ad_range_v[0], io.ad_step_v
-        self._da_lo_v, self._da_step = io.da_range_v[0], io.da_step_v
-        self._da_max = 2**io.da_bits - 1
+        self._conv = Codes(rig.io)
         self.identity: str | None = None
         self.link_errors = {"crc": 0, "framing": 0, "sequence": 0, "timeouts": 0, "watchdog": 0}
         self._port = None
@@ -72,7 +70,7 @@ class SerialBoard(Board):
         self._fresh = False
         self._outstanding = False  # a command is out whose sample has not been read
         self._commanded = False  # a command has been written since the board was opened
-        self._null_codes = [int(round((0.0 - self._da_lo_v) / self._da_step))] * 6
+        self._null_codes = self._conv.da_codes(np.zeros(6))
 
     # -- hooks -----------------------------------------------------------------------------
 
@@ -110,10 +108,6 @@ class SerialBoard(Board):
         self._last_seq = None
         self._newest = None
         self._outstanding = self._commanded = False
-
-    def _reopen(self) -> None:
-        self._close()
-        self._open()
 
     def _wait_hello(self) -> p.Hello:
         deadline = time.monotonic() + HELLO_TIMEOUT_S
@@ -196,14 +190,12 @@ class SerialBoard(Board):
         self._fresh = False
         self._outstanding = False
         s = self._newest
-        volts = self._ad_lo + self._ad_step * np.asarray(s.codes, dtype=float)
-        return s.board_time_us * 1e-6, volts
+        return s.board_time_us * 1e-6, self._conv.ad_volts(s.codes)
 
     def _write(self, valve_v, dump_open):
-        codes = np.clip(np.rint((valve_v - self._da_lo_v) / self._da_step), 0, self._da_max)
         flags = p.FLAG_ENABLE | (p.FLAG_DUMP if dump_open else 0)
         self._seq_out = (self._seq_out + 1) & 0xFFFF
-        self._send(p.encode_command(self._seq_out, flags, codes.astype(int).tolist()))
+        self._send(p.encode_command(self._seq_out, flags, self._conv.da_codes(valve_v)))
         self._outstanding = self._commanded = True
 
     def _send(self, data: bytes) -> None:

@@ -26,7 +26,6 @@ import os
 import select
 import threading
 import time
-import tty
 
 from hal.emulation import FAULT_KINDS, EmulatedBoard, LinkFault, parse_fault
 from hal.serial import protocol as p
@@ -48,17 +47,8 @@ class BoardEmulator(EmulatedBoard):
         self.baud_rate = baud_rate or rig.board.serial.baud_rate
         self.usb_latency_s = float(usb_latency_s)
         self.identity = identity
-        self.master, slave = os.openpty()
-        tty.setraw(slave)  # the host's pyserial sets raw mode too; no echo before it does
-        self._slave = slave
-        self.device = os.ttyname(slave)
         self.link = link
-        if link:
-            try:
-                os.unlink(link)
-            except FileNotFoundError:
-                pass
-            os.symlink(self.device, link)
+        self._open_pty(link)
         self._reader = p.FrameReader()
         self._seq = 0
         self._line_free_t = 0.0  # when the board-to-host line has sent what it was given
@@ -146,14 +136,4 @@ class BoardEmulator(EmulatedBoard):
         self.close()
 
     def close(self) -> None:
-        for fd in (self.master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self.master = self._slave = -1
-        if self.link:
-            try:
-                os.unlink(self.link)
-            except OSError:
-                pass
+        self._close_pty()

@@ -287,16 +287,17 @@ class KinematicsSolver:
         q = self.neutral_pose if guess is None else np.asarray(guess, dtype=float)
         q_l = q.tolist() if q.shape == (6,) else None
         memo = self._memo
-        memo_hit = memo is not None and memo[0] == q_l and self._compiled is None  # finite
+        memo_hit = memo is not None and memo[0] == q_l  # a pose in the memo is finite
+        if not memo_hit and (q_l is None or not (max(q_l) < _INF and min(q_l) > -_INF
+                                                 and sum(q_l) == sum(q_l))):
+            q = self.neutral_pose  # a useless guess: start from neutral (q is never modified)
+            q_l = [0.0] * 6
+        if self._compiled is not None:  # the same iteration, compiled (use_compiled)
+            result = self.last = self._compiled(target, q)
+            return result
         if memo_hit:
             trig, M, buf, y = memo[1]  # y(q) from the last solve's final iterate
         else:
-            if q_l is None or not (max(q_l) < _INF and min(q_l) > -_INF and sum(q_l) == sum(q_l)):
-                q = self.neutral_pose  # a useless guess: start from neutral (q is never modified)
-                q_l = [0.0] * 6
-            if self._compiled is not None:
-                result = self.last = self._compiled(target, q)
-                return result
             trig, M, buf, y = self._fk_legs(q_l)
         tol2 = self.tolerance_m**2
         r = y - target

@@ -281,7 +281,7 @@ def run(rig, controller: str | None = None, *, dofs=ch.DOFS, quick: bool = False
                                              LINEARITY_HZ)
                 gains.append(ratio)
                 lin_amps.append(amp)
-                if level == 0.1 or (noise is None and level >= 0.1):
+                if noise is None and level >= 0.1:  # at the first level of 10 % or more
                     acc = ch.moving_average(ch.acceleration(trace.t_s, trace.rate), 5)[win]
                     noise = ch.noise_ratio(trace.t_s[win], acc[:, k], LINEARITY_HZ)
                     parasitic = ch.parasitic(trace.t_s[win], acc, trace.pose[win], k, LINEARITY_HZ)
@@ -331,7 +331,8 @@ def run(rig, controller: str | None = None, *, dofs=ch.DOFS, quick: bool = False
             else:
                 entry["dynamic_threshold_s"] = None
             back = float(trace.command[-1, k]) if len(trace.t_s) else 0.0
-            _return_to_neutral(bench, k, back)
+            _move(bench, k, back, 0.0, lim)
+            bench.hold(0.3)
             # repeatability: three moves (two, quick) to +30 % (15 %) and back; the spread of
             # the end positions
             target = (0.15 if quick else 0.3) * lim.position
@@ -449,12 +450,6 @@ def _move(bench: Bench, k: int, a: float, b: float, lim: ch.DofLimits) -> dict |
         return _at(k, a + (b - a) * s**3 * (10 - 15 * s + 6 * s * s))
 
     return bench.stream(pose_at, duration + bench.dt_s).fault
-
-
-def _return_to_neutral(bench: Bench, k: int, value: float) -> None:
-    lim = ch.dof_limits(bench.rig)[ch.DOFS[k]]
-    _move(bench, k, value, 0.0, lim)
-    bench.hold(0.3)
 
 
 def write_report(report: dict, out_dir: str | Path) -> list[Path]:

@@ -16,6 +16,7 @@ import sys
 import time
 
 from tests.conftest import REPO_ROOT as REPO
+from tests.hal.daemon_on_board import engage_and_move, wait_standby
 
 
 def _rig_file(tmp_path, text_change=None):
@@ -54,33 +55,11 @@ def test_stewartd_drives_the_can_board_through_an_slcan_adapter_and_its_watchdog
                                    "--backend", "can", "--can-interface", "slcan", "--device", link,
                                    "--socket", sock, "--clock", "realtime"], cwd=REPO, env=env,
                                   stderr=subprocess.PIPE, text=True)
-        from stewartd.interfaces.client import Connection, DaemonNotRunning, DaemonRefused
-
-        deadline = time.monotonic() + 120
-        while True:
-            assert daemon.poll() is None, daemon.stderr.read()
-            try:
-                if Connection(sock, 5).request("status")["state"] == "STANDBY":
-                    break
-            except (DaemonNotRunning, DaemonRefused, OSError):
-                pass
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
-        with Connection(sock, 30) as c:
-            c.request("engage", timeout_s=30)
-            deadline = time.monotonic() + 60
-            while (st := c.request("status"))["state"] != "ENGAGED" or st["busy"]:
-                assert st["state"] in ("ENGAGING", "ENGAGED"), st
-                assert time.monotonic() < deadline
-                time.sleep(0.2)
-            c.request("move", {"pose": [0, 0, 0.02, 0, 0, 0], "duration_s": 2.0}, timeout_s=30)
-            time.sleep(3.0)
-            st = c.request("status")
-            assert st["state"] == "ENGAGED" and st["faults"] == [], st
-            assert abs(st["pose"][2] - 0.02) < 0.002, st["pose"]  # tracking and 0.2 mm LVDT quanta
-            links = st["board_errors"]["link"]
-            assert set(links) >= {"framing", "sequence", "repeated", "stale", "timeouts", "watchdog", "bus"}
-            assert links["framing"] == links["sequence"] == links["repeated"] == links["bus"] == 0, links
+        wait_standby(daemon, sock)
+        st = engage_and_move(sock)
+        links = st["board_errors"]["link"]
+        assert set(links) >= {"framing", "sequence", "repeated", "stale", "timeouts", "watchdog", "bus"}
+        assert links["framing"] == links["sequence"] == links["repeated"] == links["bus"] == 0, links
         assert time.monotonic() - t_start < 100  # python-can's 2 s sleep after open was not taken
         # the daemon dies engaged: the board's own watchdog nulls the valves within
         # io.watchdog_s (50 ms) and one of the board's 4 ms periods

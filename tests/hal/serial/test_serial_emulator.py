@@ -19,6 +19,7 @@ from hal.base import BoardIOError, BoardTimeout
 from hal.serial import protocol as p
 from hal.serial.board import SerialBoard
 from hal.serial.emulator import BoardEmulator, LinkFault, parse_fault
+from tests.hal.daemon_on_board import engage_and_move, wait_standby
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -145,34 +146,10 @@ def test_stewartd_drives_the_emulated_board_over_the_serial_link(tmp_path):
                                    "config/prototype.toml", "--backend", "serial", "--device",
                                    link, "--socket", sock, "--clock", "realtime"], cwd=REPO,
                                   env=env, stderr=subprocess.PIPE, text=True)
-        from stewartd.interfaces.client import Connection, DaemonNotRunning, DaemonRefused
-
-        deadline = time.monotonic() + 120
-        while True:
-            assert daemon.poll() is None, daemon.stderr.read()
-            try:
-                if Connection(sock, 5).request("status")["state"] == "STANDBY":
-                    break
-            except (DaemonNotRunning, DaemonRefused, OSError):
-                pass
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
-        with Connection(sock, 30) as c:
-            c.request("engage", timeout_s=30)
-            deadline = time.monotonic() + 60
-            while (st := c.request("status"))["state"] != "ENGAGED" or st["busy"]:
-                assert st["state"] in ("ENGAGING", "ENGAGED"), st
-                assert time.monotonic() < deadline
-                time.sleep(0.2)
-            c.request("move", {"pose": [0, 0, 0.02, 0, 0, 0], "duration_s": 2.0}, timeout_s=30)
-            time.sleep(3.0)
-            st = c.request("status")
-            assert st["state"] == "ENGAGED" and st["faults"] == [], st
-            # the pose from the LVDTs through the link: at the move's end (2 mm: tracking and
-            # the LVDTs' 0.2 mm quanta)
-            assert abs(st["pose"][2] - 0.02) < 0.002, st["pose"]
-            links = st["board_errors"]["link"]
-            assert links["crc"] == 0 and links["framing"] == 0, links
+        wait_standby(daemon, sock)
+        st = engage_and_move(sock)
+        links = st["board_errors"]["link"]
+        assert links["crc"] == 0 and links["framing"] == 0, links
         # the daemon dies engaged (SIGKILL: no parking, no last command): the board's own
         # watchdog nulls the valves within io.watchdog_s (50 ms) and a control period
         daemon.kill()
