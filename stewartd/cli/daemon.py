@@ -130,7 +130,13 @@ def main(argv: list[str] | None = None) -> int:
         if host is not None:
             host.status_source = daemon.host_view
             log.info("host_interface", address=host.name, protocol=host.kind,
-                     allow=sorted(host.allow))
+                     allow=sorted(host.allow), ports=sorted(host.allow_ports),
+                     authenticated=host.key is not None, owner_checked=host.check_owner,
+                     kernel_filter=host.kernel_filter)
+            from stewartd.rig.config import host_warnings
+
+            for key_path, text in host_warnings(rig):
+                log.warning("host_config", key=key_path, warning=text)
     except (OSError, ValueError, StewartdError, FrontendError) as err:
         if host is not None:
             host.close()
@@ -156,15 +162,31 @@ def open_host_endpoint(rig, address: str | None):
         if not sep or not port_text.isdigit() or not 0 < int(port_text) < 65536:
             raise ValueError(f"--host-udp {address!r}: expected ADDRESS:PORT, e.g. 127.0.0.1:7800")
         port = int(port_text)
+    from stewartd.interfaces.endpoint import uid_permission
+    from stewartd.rig.config import permitted_ids, read_host_key
+
+    key = None
+    if h.protocol == "stewartd":
+        key = read_host_key(rig)
+        if key is None and h.require_key:
+            raise ValueError("[host] key_file: the stewartd protocol authenticates every "
+                             "datagram with a host key: set key_file (openssl rand -hex 32 > "
+                             "FILE; chmod 640), or, for a loopback test rig only, require_key "
+                             "= false")
+    if key is None and not bind.startswith("127.") and h.protocol == "stewartd":
+        raise ValueError(f"[host] require_key = false is for a loopback bind only, not {bind}")
+    uids, gids = permitted_ids(rig, "daemon")
     options = dict(allow=h.allow, max_datagrams_per_cycle=h.max_datagrams_per_cycle,
-                   max_delay_s=h.max_delay_s)
+                   max_delay_s=h.max_delay_s, allow_ports=h.allow_ports,
+                   permits_uid=uid_permission(uids, gids), max_hosts=h.max_hosts,
+                   forget_after_s=h.forget_after_s)
     if h.protocol == "moog":
         from stewartd.interfaces.moog_endpoint import MoogEndpoint
 
         return MoogEndpoint(bind, port, envelope=h.moog, **options)
     from stewartd.interfaces.udp_host import UdpHostEndpoint
 
-    return UdpHostEndpoint(bind, port, **options)
+    return UdpHostEndpoint(bind, port, key=key, **options)
 
 
 def take_lock(socket_path: str) -> int:

@@ -44,6 +44,12 @@ def _config_check(args: argparse.Namespace) -> int:
             print(f"{err.path}: {len(err.problems)} problem(s)", file=sys.stderr)
             print(str(err), file=sys.stderr)
         return 1
+    from stewartd.rig.config import host_warnings
+
+    warnings = host_warnings(rig)
+    if not args.json:
+        for key_path, text in warnings:
+            print(f"{args.file}: warning: {key_path}: {text}", file=sys.stderr)
     summary = rig_summary(rig)
     budgets = [budget_for(rig, name)[0] for name in ("serial", "can")]
     summary["link_budget"] = {
@@ -52,7 +58,8 @@ def _config_check(args: argparse.Namespace) -> int:
                    "max_rate_hz": b.max_rate_hz, "sample_delay_cycles": b.sample_delay_cycles,
                    "fits": b.fits, **b.detail} for b in budgets]}
     if args.json:
-        print(json.dumps({"ok": True, "file": args.file, "summary": summary}, indent=2))
+        print(json.dumps({"ok": True, "file": args.file, "summary": summary,
+                          "warnings": [{"key": k, "warning": t} for k, t in warnings]}, indent=2))
     else:
         print(format_summary(summary, args.file))
         print(f"link budget (board.backend = {rig.board.backend!r}; each board link at the loop rate):")
@@ -304,8 +311,16 @@ def _host_test(args: argparse.Namespace) -> int:
     if args.mode == "moog":
         report = run_moog((addr, int(port)), bind=args.bind)
     else:
+        key = None
+        if args.key_file is not None:
+            try:
+                with open(args.key_file, encoding="ascii") as fh:
+                    key = bytes.fromhex(fh.read().strip())
+            except (OSError, ValueError, UnicodeDecodeError) as err:
+                print(f"stewartctl host-test: --key-file {args.key_file}: {err}", file=sys.stderr)
+                return 2
         report = run((addr, int(port)), stream_hz=args.rate, timeout_test=args.timeout_test,
-                     host_timeout_s=args.host_timeout, bind=args.bind)
+                     host_timeout_s=args.host_timeout, bind=args.bind, key=key)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(report.as_dict(), fh, indent=2)
@@ -1001,6 +1016,8 @@ def build_parser() -> argparse.ArgumentParser:
     ht.add_argument("--host-timeout", type=float, default=2.0, metavar="S",
                     help="the daemon's supervisor.host_timeout_s (for the pause and silence checks)")
     ht.add_argument("--bind", default="127.0.0.1", help="the host's own address (allowlisted)")
+    ht.add_argument("--key-file", metavar="FILE", help="the daemon's host key ([host] key_file); "
+                    "without it the datagrams are version 1 (a daemon with require_key = false)")
     ht.add_argument("--json", metavar="OUT", help="write the checks as JSON")
     ht.set_defaults(func=_host_test)
     # --socket and --timeout after the command too (`stewartctl status --socket P`); given

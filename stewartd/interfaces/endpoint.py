@@ -27,6 +27,38 @@ def new_client_id() -> int:
     return next(_client_ids)
 
 
+def uid_permission(permitted_uids=(), permitted_gids=(), allow_root: bool = True,
+                   allow_own_uid: bool = True):
+    """The Unix socket's permission rule for a bare uid (a UDP host's socket owner, from the
+    kernel's table): root, the daemon's own user, a permitted user, or a member of a permitted
+    group (primary or supplementary, from the user and group databases, asked once per uid)."""
+    import os
+    import pwd
+
+    uids, gids, own = frozenset(permitted_uids), frozenset(permitted_gids), os.geteuid()
+    known: dict[int, bool] = {}
+
+    def permits(uid: int) -> bool:
+        verdict = known.get(uid)
+        if verdict is None:
+            if (allow_root and uid == 0) or (allow_own_uid and uid == own) or uid in uids:
+                verdict = True
+            elif not gids:
+                verdict = False
+            else:
+                try:
+                    entry = pwd.getpwuid(uid)
+                    groups = set(os.getgrouplist(entry.pw_name, entry.pw_gid))
+                except (KeyError, OSError):
+                    groups = set()
+                verdict = bool(groups & gids)
+            if len(known) < 1024:
+                known[uid] = verdict
+        return verdict
+
+    return permits
+
+
 @dataclass(frozen=True)
 class Peer:
     """Who is at the other end of a connection, from the kernel at accept."""
@@ -37,6 +69,10 @@ class Peer:
     gid: int
     groups: frozenset[int] = frozenset()
     endpoint: str = ""  #: the name of the endpoint it came through
+    #: a host of a UDP host endpoint (the dispatcher's host rules: stream owner, no reset of
+    #: an ESTOP or a stop fault, engage only where the rig file allows it)
+    host: bool = False
+    address: str = ""  #: a host's ADDRESS:PORT
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""stewartd's UDP host protocol, version 1: packet codecs, validation, sequencing, counters.
+"""stewartd's UDP host protocol, versions 1 and 2: packet codecs, authentication, validation,
+sequencing, counters.
 
 ``docs/host-protocol.md`` is the protocol for a host author; this module is its one
 implementation (the tables below are the ones that document quotes, and a test holds the
@@ -10,6 +11,10 @@ Every packet is one UDP datagram, little-endian, ``struct`` layouts without padd
                        sequence u32 (wraps) | timestamp u64 (ns, the sender's clock)
     body               by kind (below)
     checksum (4 bytes) CRC-32 (zlib.crc32, the IEEE 802.3 polynomial) of every byte before it
+                       (version 1: unauthenticated, taken only with ``[host] require_key =
+                       false`` on a loopback bind)
+    tag (16 bytes)     version 2, in place of the checksum: HMAC-SHA256 of every byte before
+                       it with the host key (``[host] key_file``), its first 16 bytes
 
 | kind | code | body | datagram |
 |---|---|---|---|
@@ -19,6 +24,8 @@ Every packet is one UDP datagram, little-endian, ``struct`` layouts without padd
 | ``engage``, ``park``, ``reset``, ``estop``, ``stop`` | 4-8 | none | 24 |
 | ``status`` | 9 | none (asks for a reply, commands nothing) | 24 |
 | ``reply`` | 129 | daemon -> host: :data:`REPLY_BODY` | 96 |
+
+(the datagram sizes are version 1's; version 2's are 12 bytes longer: :data:`SIZES_V2`)
 
 :func:`decode` takes a host's datagram and returns a :class:`Packet`, or raises
 :class:`HostProtocolError` (and nothing else) with a :class:`Reason` and the field at fault;
@@ -31,6 +38,8 @@ caller gives (the loop's ``State`` values, the supervisor's ``FAULT_CODES`` keys
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import struct
 import zlib
@@ -40,7 +49,13 @@ from enum import IntEnum
 
 from stewartd.errors import StewartdError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 1  #: the unauthenticated version (CRC-32)
+AUTH_VERSION = 2  #: the authenticated version (HMAC-SHA256 tag)
+VERSIONS = (PROTOCOL_VERSION, AUTH_VERSION)
+#: bytes of the HMAC-SHA256 tag a version 2 datagram ends with (128 bits)
+TAG_BYTES = 16
+#: the shortest host key accepted (bytes): 128 bits
+MIN_KEY_BYTES = 16
 MAGIC = b"STWD"
 #: magic, version, kind, reserved (0), sequence, timestamp (ns)
 HEADER = struct.Struct("<4sBBHIQ")
@@ -89,6 +104,9 @@ SIZES: dict[Kind, int] = {
     **{k: HEADER.size + CHECKSUM.size for k in STATE_KINDS},
     Kind.REPLY: HEADER.size + REPLY_BODY.size + CHECKSUM.size,
 }
+#: the datagram size of each kind in version 2 (the tag in place of the checksum)
+SIZES_V2: dict[Kind, int] = {k: n - CHECKSUM.size + TAG_BYTES for k, n in SIZES.items()}
+_SIZES = {PROTOCOL_VERSION: SIZES, AUTH_VERSION: SIZES_V2}
 
 
 class Reason(IntEnum):
@@ -113,6 +131,9 @@ class Reason(IntEnum):
     NOT_SUPPORTED = 16  #: a mode this daemon does not (yet) serve
     REFUSED = 17  #: refused by the daemon for another reason (its message is in the log)
     INTERNAL_ERROR = 18  #: the daemon failed (its log has it)
+    UNAUTHENTICATED = 19  #: no valid tag (version 1 where a key is required, a wrong key): dropped unanswered
+    NOT_OWNER = 20  #: another host holds the stream (the reply says so; nothing moved)
+    AHEAD = 21  #: a timestamp far ahead of the host's others: refused, the baseline kept
 
 
 class Status(IntEnum):
@@ -207,18 +228,29 @@ def _six(values: Sequence[float], kind: Kind, allow_nan: bool = False) -> tuple[
     return tuple(out)
 
 
-def _frame(kind: int, sequence: int, timestamp_ns: int, body: bytes) -> bytes:
+def tag(key: bytes, data) -> bytes:
+    """The version 2 tag of ``data``: the first :data:`TAG_BYTES` of HMAC-SHA256 with ``key``."""
+    return hmac.digest(key, data, hashlib.sha256)[:TAG_BYTES]
+
+
+def _frame(kind: int, sequence: int, timestamp_ns: int, body: bytes,
+           key: bytes | None = None) -> bytes:
     if not 0 <= sequence < SEQUENCE_MODULUS:
         raise HostProtocolError(Reason.MALFORMED_LENGTH, "sequence", f"{sequence} is not a u32")
     if not 0 <= timestamp_ns < 1 << 64:
         raise HostProtocolError(Reason.MALFORMED_LENGTH, "timestamp", f"{timestamp_ns} is not a u64")
-    head = HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, 0, sequence, timestamp_ns) + body
-    return head + CHECKSUM.pack(zlib.crc32(head))
+    if key is None:
+        head = HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, 0, sequence, timestamp_ns) + body
+        return head + CHECKSUM.pack(zlib.crc32(head))
+    head = HEADER.pack(MAGIC, AUTH_VERSION, kind, 0, sequence, timestamp_ns) + body
+    return head + tag(key, head)
 
 
-def encode(kind: Kind, sequence: int, timestamp_ns: int, values: Sequence[float] = ()) -> bytes:
+def encode(kind: Kind, sequence: int, timestamp_ns: int, values: Sequence[float] = (),
+           key: bytes | None = None) -> bytes:
     """A host's datagram: ``values`` are the six values of a pose, length or cueing packet
-    (finite, within float32's range; the error names the field), none for the others."""
+    (finite, within float32's range; the error names the field), none for the others. With
+    ``key`` (the host key's bytes) a version 2 datagram with its tag, else version 1."""
     kind = Kind(kind)
     if kind is Kind.REPLY:
         raise HostProtocolError(Reason.UNKNOWN_KIND, "kind", "a reply is made by encode_reply")
@@ -229,7 +261,7 @@ def encode(kind: Kind, sequence: int, timestamp_ns: int, values: Sequence[float]
                                 f"{kind.name.lower()} carries no values")
     else:
         body = b""
-    return _frame(kind, sequence, timestamp_ns, body)
+    return _frame(kind, sequence, timestamp_ns, body, key)
 
 
 def fault_bits(codes: Iterable[str]) -> int:
@@ -251,8 +283,9 @@ def fault_codes(bits: int) -> tuple[str, ...]:
                  for i in range(32) if bits >> i & 1)
 
 
-def encode_reply(reply: Reply) -> bytes:
-    """The daemon's reply datagram (NaN allowed in the measured pose and lengths)."""
+def encode_reply(reply: Reply, key: bytes | None = None) -> bytes:
+    """The daemon's reply datagram (NaN allowed in the measured pose and lengths); with
+    ``key``, version 2 (tagged: the host can tell the daemon's replies from anyone's)."""
     state = STATE_CODES.get(reply.state)
     if state is None:
         raise HostProtocolError(Reason.REFUSED, "state", f"unknown state {reply.state!r} "
@@ -271,16 +304,18 @@ def encode_reply(reply: Reply) -> bytes:
         reply.host_timestamp_ns, state, severe, 0, fault_bits(reply.faults),
         *_six(reply.pose, Kind.POSE, allow_nan=True),
         *_six(reply.leg_lengths_m, Kind.LENGTH, allow_nan=True))
-    return _frame(Kind.REPLY, reply.sequence, reply.timestamp_ns, body)
+    return _frame(Kind.REPLY, reply.sequence, reply.timestamp_ns, body, key)
 
 
 # ---------------------------------------------------------------------------------------------
 # Decoding
 
 
-def _header(data, kinds: frozenset[int]) -> tuple[int, int, int]:
-    """Checks common to both directions, in the documented order; (kind, sequence, timestamp).
-    ``kinds``: the kinds this direction takes."""
+def _header(data, kinds: frozenset[int], key: bytes | None,
+            require_key: bool) -> tuple[int, int, int, int]:
+    """Checks common to both directions, in the documented order; (kind, sequence, timestamp,
+    version). ``kinds``: the kinds this direction takes; ``key``: the host key (version 2
+    datagrams are verified with it); ``require_key``: a version 1 datagram is refused."""
     n = len(data)
     if n > MAX_DATAGRAM_BYTES:
         raise HostProtocolError(Reason.OVERSIZED, "length",
@@ -291,14 +326,30 @@ def _header(data, kinds: frozenset[int]) -> tuple[int, int, int]:
     magic, version, kind, reserved, sequence, stamp = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise HostProtocolError(Reason.BAD_MAGIC, "magic", f"{bytes(magic)!r}, not {MAGIC!r}")
-    if version != PROTOCOL_VERSION:
+    if version not in VERSIONS:
         raise HostProtocolError(Reason.WRONG_VERSION, "version",
-                                f"{version}, this daemon speaks {PROTOCOL_VERSION}")
-    (crc,) = CHECKSUM.unpack_from(data, n - CHECKSUM.size)
-    actual = zlib.crc32(memoryview(data)[: n - CHECKSUM.size])
-    if crc != actual:
-        raise HostProtocolError(Reason.BAD_CHECKSUM, "checksum",
-                                f"0x{crc:08x} in the datagram, 0x{actual:08x} computed")
+                                f"{version}, this daemon speaks {PROTOCOL_VERSION} and {AUTH_VERSION}")
+    if version == PROTOCOL_VERSION:
+        if require_key:
+            raise HostProtocolError(Reason.UNAUTHENTICATED, "version", "an unauthenticated "
+                                    "version 1 datagram; this end takes version 2, tagged with "
+                                    "the host key")
+        (crc,) = CHECKSUM.unpack_from(data, n - CHECKSUM.size)
+        actual = zlib.crc32(memoryview(data)[: n - CHECKSUM.size])
+        if crc != actual:
+            raise HostProtocolError(Reason.BAD_CHECKSUM, "checksum",
+                                    f"0x{crc:08x} in the datagram, 0x{actual:08x} computed")
+    else:
+        if key is None:
+            raise HostProtocolError(Reason.UNAUTHENTICATED, "version", "a version 2 (tagged) "
+                                    "datagram, but this end has no host key ([host] key_file)")
+        if n < HEADER.size + TAG_BYTES:
+            raise HostProtocolError(Reason.MALFORMED_LENGTH, "length", f"{n} bytes, shorter "
+                                    f"than a header and tag ({HEADER.size + TAG_BYTES})")
+        body = memoryview(data)[: n - TAG_BYTES]
+        if not hmac.compare_digest(tag(key, body), bytes(memoryview(data)[n - TAG_BYTES:])):
+            raise HostProtocolError(Reason.UNAUTHENTICATED, "tag",
+                                    "the tag does not match this datagram with the host key")
     where = dict(sequence=sequence, kind=kind, timestamp_ns=stamp)
     if kind not in kinds:
         known = ", ".join(f"{k} {Kind(k).name.lower()}" for k in sorted(kinds))
@@ -306,12 +357,14 @@ def _header(data, kinds: frozenset[int]) -> tuple[int, int, int]:
             f"a {Kind(kind).name.lower()} packet, not a reply" if kind in _KINDS else str(kind))
         raise HostProtocolError(Reason.UNKNOWN_KIND, "kind", f"{what} (this end takes: {known})",
                                 **where)
-    if n != SIZES[kind]:
-        raise HostProtocolError(Reason.MALFORMED_LENGTH, "length", f"{n} bytes; a "
-                                f"{Kind(kind).name.lower()} packet has {SIZES[kind]}", **where)
+    sizes = _SIZES[version]
+    if n != sizes[kind]:
+        raise HostProtocolError(Reason.MALFORMED_LENGTH, "length", f"{n} bytes; a version "
+                                f"{version} {Kind(kind).name.lower()} packet has {sizes[kind]}",
+                                **where)
     if reserved:
         raise HostProtocolError(Reason.RESERVED_NONZERO, "reserved", f"{reserved}, not 0", **where)
-    return kind, sequence, stamp
+    return kind, sequence, stamp, version
 
 
 _KINDS = frozenset(int(k) for k in Kind)
@@ -319,13 +372,15 @@ _HOST_KINDS = _KINDS - {int(Kind.REPLY)}
 _REPLY_KINDS = frozenset((int(Kind.REPLY),))
 
 
-def decode(data: bytes | bytearray | memoryview) -> Packet:
+def decode(data: bytes | bytearray | memoryview, key: bytes | None = None,
+           require_key: bool = False) -> Packet:
     """A host's datagram as a :class:`Packet`; raises only :class:`HostProtocolError`.
 
     Checked in this order, the first failure reported: size (oversized before anything is
-    read, then truncated), magic, version, checksum, kind (a reply is not a host's packet),
-    size for the kind, reserved field, values finite."""
-    kind, sequence, stamp = _header(data, _HOST_KINDS)
+    read, then truncated), magic, version, checksum (version 1; refused ``unauthenticated``
+    when ``require_key``) or tag (version 2, with ``key``), kind (a reply is not a host's
+    packet), size for the kind, reserved field, values finite."""
+    kind, sequence, stamp, _ = _header(data, _HOST_KINDS, key, require_key)
     kind = Kind(kind)
     if kind not in FIELDS:
         return Packet(kind, sequence, stamp)
@@ -338,9 +393,11 @@ def decode(data: bytes | bytearray | memoryview) -> Packet:
     return Packet(kind, sequence, stamp, values)
 
 
-def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
-    """The daemon's reply datagram (what a host reads); raises only :class:`HostProtocolError`."""
-    _, sequence, stamp = _header(data, _REPLY_KINDS)
+def decode_reply(data: bytes | bytearray | memoryview, key: bytes | None = None) -> Reply:
+    """The daemon's reply datagram (what a host reads); raises only :class:`HostProtocolError`.
+    With ``key`` only a tagged (version 2) reply is taken: a host that authenticates its
+    packets believes only replies the key made."""
+    _, sequence, stamp, _ = _header(data, _REPLY_KINDS, key, key is not None)
     (answered, answered_kind, status, reason, flags, host_stamp, state, severe, reserved,
      bits, *rest) = REPLY_BODY.unpack_from(data, HEADER.size)
     try:
@@ -376,24 +433,52 @@ def to_command(packet: Packet, interpolate: bool = False):
     nothing the dispatcher takes: ``status`` (a reply only). A pose becomes a ``setpoint``,
     whose pose is in degrees at the edge: the angles are converted here; six lengths a
     ``setpoint_lengths``; a cueing packet a ``cue`` (the daemon's washout). ``interpolate``
-    goes to the two setpoints (a host at its own rate)."""
+    goes to the two setpoints (a host at its own rate).
+
+    Finite values the command models refuse (a leg length at or below 0 or above 100 m, a
+    specific force above 1000 m/s^2, an angle too large for the edge) raise
+    :class:`HostProtocolError` ``out_of_workspace`` naming the field: a refusal, never an
+    internal error."""
+    from pydantic import ValidationError
+
     from stewartd.interfaces import messages
 
     kind = packet.kind
-    if kind is Kind.POSE:
-        s, w, h, r, p, y = packet.values
-        return "setpoint", messages.Setpoint(
-            pose=(s, w, h, math.degrees(r), math.degrees(p), math.degrees(y)), interpolate=interpolate)
-    if kind is Kind.LENGTH:
-        return "setpoint_lengths", messages.SetpointLengths(lengths_m=tuple(packet.values),
-                                                             interpolate=interpolate)
-    if kind is Kind.CUEING:
-        fx, fy, fz, p, q, r = packet.values
-        return "cue", messages.Cue(specific_force_m_s2=(fx, fy, fz), angular_rate_rad_s=(p, q, r))
+    try:
+        if kind is Kind.POSE:
+            s, w, h, r, p, y = packet.values
+            return "setpoint", messages.Setpoint(
+                pose=(s, w, h, math.degrees(r), math.degrees(p), math.degrees(y)),
+                interpolate=interpolate)
+        if kind is Kind.LENGTH:
+            return "setpoint_lengths", messages.SetpointLengths(lengths_m=tuple(packet.values),
+                                                                 interpolate=interpolate)
+        if kind is Kind.CUEING:
+            fx, fy, fz, p, q, r = packet.values
+            return "cue", messages.Cue(specific_force_m_s2=(fx, fy, fz),
+                                       angular_rate_rad_s=(p, q, r))
+    except ValidationError as err:
+        raise _out_of_range(packet, err) from None
     name = _STATE_COMMANDS.get(kind)
     if name is None:
         return None
     return name, messages.COMMANDS[name]()
+
+
+def _out_of_range(packet: Packet, err) -> HostProtocolError:
+    """The first value a command model refused, as a refusal naming the packet's field."""
+    first = err.errors(include_url=False)[0]
+    loc = first.get("loc", ())
+    index = next((i for i in loc if isinstance(i, int)), None)
+    names = FIELDS[packet.kind]
+    if packet.kind is Kind.CUEING and loc and loc[0] == "angular_rate_rad_s" and index is not None:
+        index += 3
+    name = names[index] if index is not None and index < len(names) else "values"
+    value = packet.values[index] if index is not None and index < len(packet.values) else None
+    return HostProtocolError(Reason.OUT_OF_WORKSPACE, f"{packet.kind.name.lower()}.{name}",
+                             f"{value!r}: {first.get('msg', 'out of range')}",
+                             sequence=packet.sequence, kind=packet.kind,
+                             timestamp_ns=packet.timestamp_ns)
 
 
 _STATE_COMMANDS = {Kind.ENGAGE: "engage", Kind.PARK: "park", Kind.RESET: "reset",
@@ -415,6 +500,9 @@ class Arrival(IntEnum):
 
 
 ACCEPTED_ARRIVALS = frozenset((Arrival.NEW, Arrival.GAP, Arrival.RESTART))
+#: a run of packets behind the newest that begins below this is a new count's start (a
+#: restarted host begins at 0), however near the old count it is
+RESTART_FROM = 16
 
 
 class SequenceTracker:
@@ -426,9 +514,10 @@ class SequenceTracker:
     - ahead by more than ``max_gap``: RESTART (a host that restarted with another count; no
       loss counted);
     - behind (``d >= 2^31``): REORDERED, unless ``restart_confirm`` packets in a row, each the
-      one after the other and all more than ``reorder_window`` behind, say the host restarted
-      its count (a restarted host begins at 0): the last of them is a RESTART, the ones before
-      it were dropped as REORDERED. One stray old packet can never move the newest back.
+      one after the other, the first of them more than ``reorder_window`` behind or below
+      :data:`RESTART_FROM` (a restarted host begins at 0), say the host restarted its count:
+      the last of them is a RESTART, the ones before it were dropped as REORDERED. One stray
+      old packet can never move the newest back.
 
     ``classify`` returns the :class:`Arrival` and sets ``lost`` (for a GAP); the counts of
     each kind are attributes. Integers only, nothing allocated per packet."""
@@ -483,21 +572,32 @@ class SequenceTracker:
             self.restarts += 1
             return Arrival.RESTART
         behind = SEQUENCE_MODULUS - d
-        if behind > self.reorder_window:
-            if self._run and seq == (self._candidate + 1) & 0xFFFFFFFF:
-                self._run += 1
-            else:
-                self._run = 1
+        if self._run and seq == (self._candidate + 1) & 0xFFFFFFFF:
+            self._run += 1  # the next of a run behind
             self._candidate = seq
+        elif behind > self.reorder_window or seq < RESTART_FROM:
+            self._run = 1  # a run may begin far behind, or at a new count's start
+            self._candidate = seq
+        else:
+            self._run = 0
+        if self._run:
             if self._run >= self.restart_confirm:
                 self.newest = seq
                 self._run = 0
                 self.restarts += 1
                 return Arrival.RESTART
-        else:
-            self._run = 0
         self.reordered += 1
         return Arrival.REORDERED
+
+
+class Timing(IntEnum):
+    """How an arriving packet's timestamp stands to the host's others
+    (:meth:`LatenessMonitor.classify`)."""
+
+    ON_TIME = 0
+    LATE = 1  #: longer on the way than the bound: refused
+    AHEAD = 2  #: stamped far ahead of the host's clock as seen so far: refused
+    REBASED = 3  #: the host's clock jumped (restart): taken, the baseline re-taken
 
 
 class LatenessMonitor:
@@ -507,34 +607,73 @@ class LatenessMonitor:
     trip. The minimum is allowed to rise by ``drift`` (s/s: the two clocks' rate difference,
     100 ppm by default) so that a drifting host clock is not taken for a growing delay.
 
-    ``late(host_ns, arrival_ns)`` is True for a late packet (the first packet never is)."""
+    A packet stamped far ahead (its offset more than ``max_delay_s`` below the minimum: it
+    would have arrived before it was sent) is refused ``AHEAD`` and does *not* move the
+    minimum, so one stray or hostile timestamp cannot lock the host out. A host whose clock
+    really jumped (a restarted host, a stepped clock) is recognised by ``confirm`` refused
+    packets in a row whose offsets agree with each other within ``max_delay_s``: the last of
+    them is ``REBASED`` (taken) and the minimum re-taken from them. :meth:`reset` (the host
+    forgotten) starts afresh.
 
-    __slots__ = ("max_delay_ns", "drift", "_min_offset", "_last_arrival", "excess_ns")
+    ``classify(host_ns, arrival_ns)`` returns the :class:`Timing`; ``late()`` is True for a
+    refused packet (late or ahead; the first packet never is)."""
 
-    def __init__(self, max_delay_s: float, drift: float = 1e-4):
-        if not (max_delay_s > 0 and 0 <= drift < 0.01):
-            raise ValueError("max_delay_s > 0 and 0 <= drift < 0.01")
+    __slots__ = ("max_delay_ns", "drift", "confirm", "_min_offset", "_last_arrival",
+                 "excess_ns", "_run", "_run_low", "_run_high", "rebased")
+
+    def __init__(self, max_delay_s: float, drift: float = 1e-4, confirm: int = 3):
+        if not (max_delay_s > 0 and 0 <= drift < 0.01 and confirm >= 2):
+            raise ValueError("max_delay_s > 0, 0 <= drift < 0.01, confirm >= 2")
         self.max_delay_ns = int(max_delay_s * 1e9)
         self.drift = drift
+        self.confirm = confirm
         self._min_offset: int | None = None
         self._last_arrival = 0
         self.excess_ns = 0  #: the last packet's delay beyond the fastest trip
+        self._run = 0  # refused packets in a row that agree with each other
+        self._run_low = self._run_high = 0
+        self.rebased = 0  #: how often the baseline was re-taken
 
     def reset(self) -> None:
         self._min_offset = None
+        self._run = 0
 
-    def late(self, host_ns: int, arrival_ns: int) -> bool:
+    def classify(self, host_ns: int, arrival_ns: int) -> Timing:
         offset = arrival_ns - host_ns
         low = self._min_offset
         if low is None:
-            low = offset
-        else:
-            low += int(self.drift * max(arrival_ns - self._last_arrival, 0))
-            low = min(low, offset)
-        self._min_offset = low
+            self._min_offset = offset
+            self._last_arrival = arrival_ns
+            self.excess_ns = 0
+            self._run = 0
+            return Timing.ON_TIME
+        low += int(self.drift * max(arrival_ns - self._last_arrival, 0))
         self._last_arrival = arrival_ns
-        self.excess_ns = offset - low
-        return self.excess_ns > self.max_delay_ns
+        bound = self.max_delay_ns
+        excess = offset - low
+        if -bound <= excess <= bound:
+            self._min_offset = min(low, offset)
+            self.excess_ns = max(excess, 0)
+            self._run = 0
+            return Timing.ON_TIME
+        self._min_offset = low  # refused: the baseline stays where it was
+        self.excess_ns = excess
+        if self._run and max(self._run_high, offset) - min(self._run_low, offset) <= bound:
+            self._run += 1
+            self._run_low = min(self._run_low, offset)
+            self._run_high = max(self._run_high, offset)
+        else:
+            self._run, self._run_low, self._run_high = 1, offset, offset
+        if self._run >= self.confirm:
+            self._min_offset = self._run_low
+            self.excess_ns = offset - self._run_low
+            self._run = 0
+            self.rebased += 1
+            return Timing.REBASED
+        return Timing.LATE if excess > 0 else Timing.AHEAD
+
+    def late(self, host_ns: int, arrival_ns: int) -> bool:
+        return self.classify(host_ns, arrival_ns) in (Timing.LATE, Timing.AHEAD)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -551,7 +690,7 @@ class HostCounters:
     conformance test. ``malformed`` and ``refused`` are indexed by :class:`Reason`."""
 
     received: int = 0  #: datagrams read (from anyone)
-    foreign: int = 0  #: from a host outside the allowlist: counted, not read, not answered
+    foreign: int = 0  #: from outside the allowlist (past the kernel's filter): not answered
     accepted: int = 0  #: handed to the dispatcher, or answered (status) and taken
     duplicate: int = 0
     reordered: int = 0
@@ -559,6 +698,12 @@ class HostCounters:
     gaps: int = 0  #: arrivals after a gap
     lost: int = 0  #: sequence numbers the gaps skipped
     restarts: int = 0  #: new counts the host started
+    ahead: int = 0  #: stamped far ahead of the host's clock: refused, the baseline kept
+    rebased: int = 0  #: a host's clock seen to jump (restart): its lateness baseline re-taken
+    not_permitted: int = 0  #: from a socket whose owner may not move the platform (loopback)
+    unverified: int = 0  #: dropped while the owner look-up of the poll was spent on another
+    evicted: int = 0  #: hosts' state dropped for a newer host (``max_hosts``)
+    forgotten: int = 0  #: hosts' state freed after their silence (``forget_after_s``)
     replies: int = 0
     malformed: list[int] = field(default_factory=_per_reason)  #: by reason, refused by decode
     refused: list[int] = field(default_factory=_per_reason)  #: by reason, refused afterwards

@@ -60,11 +60,12 @@ class HostClient:
     """A host on one UDP socket: numbered datagrams (``packet``, ``ask``) and their replies
     (``answer_to``: the reply to one sequence number, others and late ones skipped)."""
 
-    def __init__(self, target: tuple[str, int], bind: str = "0.0.0.0"):
+    def __init__(self, target: tuple[str, int], bind: str = "0.0.0.0", key: bytes | None = None):
         self.target = target
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((bind, 0))
         self.seq = 0
+        self.key = key  #: the host key: version 2 datagrams, and only tagged replies believed
 
     def close(self) -> None:
         self.sock.close()
@@ -76,7 +77,7 @@ class HostClient:
         if seq is None:
             self.seq = (self.seq + 1) & 0xFFFFFFFF
             seq = self.seq
-        return hp.encode(kind, seq, time.monotonic_ns(), values), seq
+        return hp.encode(kind, seq, time.monotonic_ns(), values, self.key), seq
 
     def reply(self, timeout: float) -> hp.Reply | None:
         self.sock.settimeout(timeout)
@@ -87,7 +88,7 @@ class HostClient:
             except TimeoutError:
                 return None
             try:
-                return hp.decode_reply(data)
+                return hp.decode_reply(data, self.key)
             except hp.HostProtocolError:
                 if time.monotonic() > end:
                     return None
@@ -131,30 +132,44 @@ def _wait_state(host: HostClient, state: str, timeout_s: float) -> hp.Reply | No
 
 
 def run(target: tuple[str, int], *, stream_hz: float = 60.0, timeout_test: bool = False,
-        host_timeout_s: float = 2.0, bind: str = "0.0.0.0") -> HostTestReport:
+        host_timeout_s: float = 2.0, bind: str = "0.0.0.0", key: bytes | None = None,
+        engage_wait_s: float = 60.0) -> HostTestReport:
+    """``key``: the daemon's host key (``[host] key_file``; None for a daemon with
+    ``require_key = false``). Where hosts may not engage (``[host] allow_engage = false``) or
+    reset, the test waits ``engage_wait_s`` for an operator to engage with stewartctl."""
     report = HostTestReport(f"{target[0]}:{target[1]}")
-    host = HostClient(target, bind)
+    host = HostClient(target, bind, key)
     try:
-        _run(host, report, stream_hz, timeout_test, host_timeout_s)
+        _run(host, report, stream_hz, timeout_test, host_timeout_s, engage_wait_s)
     finally:
         host.close()
     return report
 
 
-def _run(host: HostClient, report: HostTestReport, hz: float, timeout_test: bool, timeout_s: float):
+def _run(host: HostClient, report: HostTestReport, hz: float, timeout_test: bool,
+         timeout_s: float, engage_wait_s: float):
     r = host.ask(hp.Kind.STATUS)
-    report.add("status is answered", "a reply to its sequence number", _describe(r), r is not None)
+    report.add("status is answered", "accepted, answering its sequence number", _describe(r),
+               r is not None and r.status is hp.Status.ACCEPTED)
     if r is None:
         return
-    # to ENGAGED: a latched fault reset (after its fade or park), then engage
-    end = time.monotonic() + 60
+    # to ENGAGED: a latched fault reset (after its fade or park), then engage; a host may not
+    # clear an ESTOP or a stop fault, nor engage where the rig file says so: an operator does
+    end = time.monotonic() + engage_wait_s
+    refused: set[str] = set()
     while r.state != "ENGAGED" and time.monotonic() < end:
         kind = hp.Kind.RESET if r.state in ("FAULT", "ESTOP") else (
             hp.Kind.ENGAGE if r.state == "STANDBY" else hp.Kind.STATUS)
-        r = host.ask(kind) or r
+        answer = host.ask(kind)
+        if answer is not None and answer.reason is hp.Reason.NOT_PERMITTED:
+            refused.add(kind.name.lower())
+        r = answer or r
         time.sleep(0.2)
         r = host.ask(hp.Kind.STATUS) or r
-    report.add("the platform engages", "ENGAGED within 60 s", r.state, r.state == "ENGAGED")
+    waited = (f" (a host may not {' or '.join(sorted(refused))} here: engage with stewartctl)"
+              if refused and r.state != "ENGAGED" else "")
+    report.add("the platform engages", f"ENGAGED within {engage_wait_s:g} s", r.state + waited,
+               r.state == "ENGAGED")
     if r.state != "ENGAGED":
         return
     period = 1.0 / hz
@@ -192,27 +207,35 @@ def _run(host: HostClient, report: HostTestReport, hz: float, timeout_test: bool
     report.add("a reordered (older) datagram is dropped", "refused reordered", _describe(r),
                r is not None and r.reason is hp.Reason.REORDERED)
     good, gseq = host.packet(hp.Kind.POSE, (0, 0, 0.005, 0, 0, 0))
+    check = hp.TAG_BYTES if host.key is not None else hp.CHECKSUM.size
 
-    def crc(body: bytes) -> bytes:
+    def seal(body: bytes) -> bytes:  # a datagram whose checksum (or tag) holds
+        if host.key is not None:
+            return body + hp.tag(host.key, body)
         return body + zlib.crc32(body).to_bytes(4, "little")
 
-    nan_body = bytearray(good[:-4])
+    nan_body = bytearray(good[:-check])
     nan_body[hp.HEADER.size + 8: hp.HEADER.size + 12] = b"\x00\x00\xc0\x7f"
     malformed = [
-        ("a corrupted datagram (one bit)", good[:-1] + bytes([good[-1] ^ 0x01]), hp.Reason.BAD_CHECKSUM),
-        ("a datagram shorter than a header", good[:10], hp.Reason.MALFORMED_LENGTH),
-        ("a pose a value short", crc(good[:-8]), hp.Reason.MALFORMED_LENGTH),
-        ("another protocol version", good[:4] + bytes([hp.PROTOCOL_VERSION + 1]) + good[5:],
-         hp.Reason.WRONG_VERSION),
-        ("another protocol's bytes", b"GET / HTTP/1.0\r\n\r\n" + bytes(20), hp.Reason.BAD_MAGIC),
-        ("a NaN in the pose", crc(bytes(nan_body)), hp.Reason.NON_FINITE),
-        ("an oversized datagram", bytes(hp.MAX_DATAGRAM_BYTES + 50), hp.Reason.OVERSIZED),
+        ("a corrupted datagram (one bit)", good[:-1] + bytes([good[-1] ^ 0x01])),
+        ("a datagram shorter than a header", good[:10]),
+        ("a pose a value short", seal(good[:-check - 4])),
+        ("another protocol version", good[:4] + bytes([hp.AUTH_VERSION + 1]) + good[5:]),
+        ("another protocol's bytes", b"GET / HTTP/1.0\r\n\r\n" + bytes(20)),
+        ("a NaN in the pose", seal(bytes(nan_body))),
+        ("an oversized datagram", bytes(hp.MAX_DATAGRAM_BYTES + 50)),
+        ("a 1-byte datagram", b"\x00"),
     ]
-    for name, data, reason in malformed:
+    if host.key is not None:
+        v1 = hp.encode(hp.Kind.ESTOP, (host.seq + 1) & 0xFFFFFFFF, time.monotonic_ns())
+        malformed += [("an unauthenticated (version 1) estop", v1),
+                      ("an estop tagged with another key",
+                       hp.encode(hp.Kind.ESTOP, (host.seq + 1) & 0xFFFFFFFF,
+                                 time.monotonic_ns(), key=bytes(32)))]
+    for name, data in malformed:
         host.send_raw(data)
-        r = host.answer_to(None, 1.0)
-        report.add(f"{name} is refused", f"refused {reason.name.lower()}", _describe(r),
-                   r is not None and r.status is hp.Status.REFUSED and r.reason is reason)
+        r = host.answer_to(None, 0.5)
+        report.add(f"{name} is dropped", "not answered", _describe(r), r is None)
     after = host.ask(hp.Kind.STATUS)
     moved = (abs(after.pose[2] - before.pose[2]) if after is not None and before is not None
              else math.inf)
@@ -247,8 +270,9 @@ def run_moog(target: tuple[str, int], *, bind: str = "0.0.0.0",
              heave_neutral_m: float | None = None) -> HostTestReport:
     """The base's conformance as its hosts rely on it: every command answered with a 40-byte
     reply; DOF mode taken at rest; engage from idle within the 12 s a host gives it; new
-    positions streamed at 60 Hz followed with no fault; a malformed datagram answered and
-    nothing moved; park back to idle. ``heave_neutral_m``: what the host sends as heave at
+    positions streamed at 60 Hz followed with no fault; a malformed datagram not answered and
+    nothing moved; park back to idle. The host engages, as MCIS does: the daemon must allow it
+    (``[host] allow_engage = true``). ``heave_neutral_m``: what the host sends as heave at
     neutral (the envelope's, default MCIS's -0.2286 m)."""
     from stewartd.interfaces import moog
 
@@ -325,9 +349,10 @@ def run_moog(target: tuple[str, int], *, bind: str = "0.0.0.0",
         r = send(moog.Word.NEW_POSITION, raw=b"\x00\x00\x00\x82" + bytes(10))  # a short datagram
         after = send(moog.Word.NEW_POSITION)
         moved = abs(after.heave - before.heave) if (after and before) else math.inf
-        report.add("a malformed datagram is answered and moves nothing", "a reply, still ENGAGED",
+        report.add("a malformed datagram is not answered and moves nothing",
+                   "no reply, still ENGAGED",
                    f"{state(r)}, then {state(after)}, heave {moved * 1e3:.2f} mm",
-                   r is not None and after is not None and after.state == moog.MoogState.ENGAGED
+                   r is None and after is not None and after.state == moog.MoogState.ENGAGED
                    and moved < 1e-3)
         r = send(0xDEAD)
         report.add("an unknown command word changes nothing", "a reply, still ENGAGED", state(r),

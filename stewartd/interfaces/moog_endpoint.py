@@ -29,34 +29,42 @@ from stewartd.rig.config import MoogEnvelope
 
 
 class MoogEndpoint(UdpHostEndpoint):
+    """The Moog mode on ``(bind_address, port)``. The protocol has no authentication: what it
+    rests on is the endpoint's (the kernel's allowlist filter of address and port, and on a
+    loopback bind the sending socket's owner: ``UdpHostEndpoint``), and the dispatcher's host
+    rules. The base's session (command mode, inhibit, disable) is the endpoint's, one for all
+    hosts, as the real base has one: an inhibit holds whoever sent it, and a host restarted on
+    a new port finds the mode it left."""
+
     kind = "moog"
 
     def __init__(self, bind_address: str = "127.0.0.1", port: int = 7800,
                  allow: tuple[str, ...] = ("127.0.0.1",), status_source=None,
                  max_datagrams_per_cycle: int = 16, max_delay_s: float = 0.1,
-                 envelope: MoogEnvelope | None = None):
+                 envelope: MoogEnvelope | None = None, **options):
+        options.pop("key", None)  # no key in this protocol
         super().__init__(bind_address, port, allow, status_source, max_datagrams_per_cycle,
-                         max_delay_s)
+                         max_delay_s, **options)
         self.name = f"moog:{self.address[0]}:{self.address[1]}"
         self.envelope = envelope or MoogEnvelope()
-        self._sessions: dict[tuple[str, int], moog.MoogSession] = {}
+        self.session = moog.MoogSession()  #: the base's session: one, whoever sends
         self.clamped = 0  #: commands with an axis clamped to the envelope's limits
 
-    def _datagram(self, data, addr, stats: PollStats) -> None:
+    def _datagram(self, data, addr, host: _Host | None, arrival_ns: int, stats: PollStats) -> None:
         stats.requests += 1
-        host = self._host(addr)
-        session = self._sessions.get(addr, moog.MoogSession())
         try:
             cmd = moog.decode_command(data)
-        except moog.MoogProtocolError as err:
+        except moog.MoogProtocolError as err:  # not answered (docs/moog-mode.md)
             self.counters.count_malformed(err.reason)
             stats.errors += 1
-            self._moog_reply(host, session, stats)
+            return
+        host = self._seen(addr, host, arrival_ns)
+        if host is None:
             return
         state, reaction, _ = self._view()
-        session = session.observe(state)
+        session = self.session.observe(state)
         decision = moog.decide(cmd.word, moog.moog_state(state, reaction, session), session)
-        self._sessions[addr] = session = decision.session
+        self.session = session = decision.session
         action = decision.action
         if action is moog.Action.REFUSED:
             self.counters.count_refused(moog.REFUSAL_COUNTER.get(decision.reason, hp.Reason.REFUSED))
@@ -73,7 +81,7 @@ class MoogEndpoint(UdpHostEndpoint):
                 stats.errors += 1
         else:
             self.counters.accepted += 1  # a word with nothing to do now is still taken
-        self._moog_reply(host, session, stats)
+        self._moog_reply(host, self.session, stats)
 
     def _view(self):
         """(state, the latched fault's reaction, the daemon's HostView or None)."""

@@ -809,7 +809,12 @@ class EffectsConfig(_Section):
 class HostInterface(_Section):
     """The UDP host interface (``stewartd.interfaces.udp_host``): a simulator host streams
     poses, leg lengths or cueing inputs, and state commands. Off unless ``enabled``; bound to
-    loopback by default; packets from an address not in ``allow`` are counted and ignored."""
+    loopback by default; packets from an address (or source port) not in ``allow``
+    (``allow_ports``) are dropped by the kernel's filter. stewartd's protocol authenticates
+    every datagram with the host key (``key_file``); ``require_key = false`` (loopback only,
+    for tests: ``config check`` warns) takes unauthenticated version 1 datagrams instead, from
+    sockets whose owner the daemon's permission model allows, as the Moog mode does on
+    loopback. No host clears an ESTOP or a stop fault; engage from a host is ``allow_engage``."""
 
     enabled: Annotated[bool, Field(strict=True)] = False
     protocol: Literal["stewartd", "moog"] = Field(
@@ -819,6 +824,24 @@ class HostInterface(_Section):
     port: Annotated[int, Field(ge=1, le=65535, strict=True)] = 7800
     allow: tuple[IPv4, ...] = Field(default=("127.0.0.1",),
                                     description="host addresses whose packets are read")
+    allow_ports: tuple[Annotated[int, Field(ge=1, le=65535, strict=True)], ...] = Field(
+        default=(), max_length=64, description="host source ports whose packets are read "
+        "(empty: any); with allow, the Moog mode's allowlist of address and port")
+    key_file: str | None = Field(
+        default=None, description="the host key (stewartd protocol): a file of at least 32 "
+        "hex digits (openssl rand -hex 32), readable only by the service's user and group")
+    require_key: Annotated[bool, Field(strict=True)] = Field(
+        default=True, description="stewartd protocol: refuse datagrams without the key's tag; "
+        "false only on a loopback bind (tests), where the sending socket's owner must be a "
+        "permitted user instead")
+    allow_engage: Annotated[bool, Field(strict=True)] = Field(
+        default=False, description="whether a host may engage the platform (else only an "
+        "operator, with stewartctl engage)")
+    max_hosts: Annotated[int, Field(ge=1, le=64, strict=True)] = Field(
+        default=8, description="hosts whose state (sequence, lateness) is kept; the least "
+        "recently heard from is dropped for a new one")
+    forget_after_s: Annotated[float, Field(ge=1, le=3600, **_F)] = Field(
+        default=10.0, description="a host silent this long is forgotten (its state freed)")
     max_datagrams_per_cycle: Annotated[int, Field(ge=1, le=1000, strict=True)] = Field(
         default=16, description="datagrams read in one cycle's slack at most (the rest wait)")
     max_delay_s: Positive = Field(
@@ -835,6 +858,20 @@ class HostInterface(_Section):
     cueing_rate_hz: Annotated[float, Field(ge=20, le=1000, **_F)] = Field(
         default=60.0, description="the rate the host sends cueing packets at: the washout's "
         "sample period")
+
+    @model_validator(mode="after")
+    def _keyed(self) -> HostInterface:
+        problems = []
+        if not self.require_key and not self.bind_address.startswith("127."):
+            problems.append(f"require_key: false is for a loopback bind only (bind_address is "
+                            f"{self.bind_address}): give the hosts a key_file")
+        if (self.enabled and self.protocol == "stewartd" and self.require_key
+                and self.key_file is None):
+            problems.append("key_file: the stewartd protocol authenticates every datagram with "
+                            "a host key: set key_file (openssl rand -hex 32 > FILE; chmod 640), "
+                            "or, for a loopback test rig only, require_key = false")
+        _raise_all(problems)
+        return self
 
 
 class RigConfig(_Section):
@@ -1189,6 +1226,64 @@ def system_problems(rig: RigConfig) -> list[tuple[str, str]]:
     ``permitted_users`` entry must be a user (or a uid), every ``permitted_groups`` entry and
     ``socket_group`` a group (or a gid). Empty when the daemon could start with these settings."""
     return _resolve_daemon(rig)[2]
+
+
+def host_warnings(rig: RigConfig) -> list[tuple[str, str]]:
+    """What ``[host]`` allows that a rig integrator should know, as (key_path, text):
+    ``config check`` prints them and ``stewartd`` logs them at start."""
+    h = rig.host
+    out = []
+    if not h.enabled:
+        return out
+    if h.protocol == "stewartd" and not h.require_key:
+        out.append(("host.require_key", "false: datagrams are not authenticated; any process of "
+                    "a permitted user on this machine may command the platform over UDP "
+                    "(for loopback tests only)"))
+    if h.bind_address == "0.0.0.0":
+        out.append(("host.bind_address", "0.0.0.0 binds every interface: bind the host "
+                    "network's own address"))
+    if h.protocol == "moog" and not h.bind_address.startswith("127."):
+        out.append(("host.protocol", "moog has no authentication: on this address its security "
+                    "is the allowlist of address and port alone (a dedicated interface or cable "
+                    "to the host)" + ("" if h.allow_ports else "; allow_ports is empty: any port")))
+    if h.allow_engage:
+        out.append(("host.allow_engage", "true: a host may engage the platform"))
+    return out
+
+
+def read_host_key(rig: RigConfig) -> bytes | None:
+    """The host key's bytes from ``[host] key_file`` (None without one). Raises
+    :class:`ConfigError` naming ``host.key_file`` when the file is missing, unreadable,
+    readable by others than its user and group, or not at least 32 hex digits."""
+    import os
+    import stat
+
+    path = rig.host.key_file
+    if path is None:
+        return None
+
+    def refuse(reason: str):
+        return ConfigError("host", [("host.key_file", f"{path}: {reason}")])
+
+    try:
+        st = os.stat(path)
+        with open(path, "rb") as f:
+            raw = f.read(4097)
+    except OSError as err:
+        raise refuse(err.strerror or str(err)) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise refuse("not a regular file")
+    if st.st_mode & 0o007:
+        raise refuse(f"readable by others (mode {stat.S_IMODE(st.st_mode):04o}): chmod o= it "
+                     "(the service's user and group only)")
+    text = raw.decode("ascii", "replace").strip()
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise refuse("not hex digits (openssl rand -hex 32 > FILE)") from None
+    if len(key) < 16:
+        raise refuse(f"{len(key)} bytes of key; at least 16 (32 hex digits)")
+    return key
 
 
 def permitted_ids(rig: RigConfig,

@@ -46,7 +46,7 @@ from stewartd.runtime import shm
 from stewartd.runtime.assembly import Assembly
 from stewartd.runtime.loop import STATE_CODES, State
 from stewartd.runtime.loop import CommandRefused as LoopRefused
-from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected
+from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected, Reaction
 from stewartd.runtime.uploads import UploadSpool
 
 log = structlog.get_logger("stewartd")
@@ -212,6 +212,8 @@ def _pose_si(pose) -> np.ndarray:
 #: a read-only reply (status, stats, faults) is rebuilt at most this often (cycles)
 SNAPSHOT_CYCLES = 10
 _READ_ONLY = frozenset(("status", "stats", "faults"))
+#: the commands that stream setpoints: one owner at a time (``Daemon._stream_rules``)
+_STREAM = frozenset(("setpoint", "setpoint_lengths", "cue"))
 
 
 @dataclass
@@ -318,6 +320,15 @@ class Daemon:
         self._waiting: dict[int, tuple] = {}  # plan ticket -> (deferred reply, command, run)
         self._last_compute_s = 0.0
         self._last_lateness_s = 0.0
+        # the stream's owner: the peer whose setpoints the loop follows, and when it was last
+        # heard from (monotonic s); others' setpoints are refused not_owner meanwhile
+        self._owner = None
+        self._owner_seen_s = 0.0
+        self.not_owner = 0  #: setpoints refused because another peer holds the stream
+        #: a host silent this long may be taken over by its own restart (same address and
+        #: user, another port): a quarter of the host timeout
+        self.takeover_s = rig.supervisor.host_timeout_s / 4
+        self._host_engage = rig.host.allow_engage
 
     def _internal_error(self, cmd, exc, peer) -> None:
         try:
@@ -374,14 +385,65 @@ class Daemon:
             self._commands += 1  # a command may change what status says: no stale snapshot
         if handler is None:
             raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
+        if peer.host:
+            self._host_rules(cmd)
+        stream = cmd in _STREAM
+        if stream:
+            self._stream_rules(peer)
         try:
-            return handler(args, peer)
+            result = handler(args, peer)
+            if stream:
+                self._owner = peer  # accepted: it holds the stream (until it ends)
+            return result
         except LoopRefused as err:
             raise CommandRefused("refused", str(err)) from None
         except CommandRejected as err:
             raise CommandRefused("rejected", str(err)) from None
         except ValueError as err:  # trajectory refusals and the like: nothing moved
             raise CommandRefused("rejected", str(err)) from None
+
+    def _host_rules(self, cmd: str) -> None:
+        """What a host may not do, whichever protocol it speaks: clear an ESTOP or a fault whose
+        reaction was stop or estop (only an operator on the Unix socket can), or engage unless
+        the rig file allows it (``[host] allow_engage``)."""
+        loop = self.loop
+        if cmd == "reset":
+            fault = loop.fault
+            if loop.state is State.ESTOP or (fault is not None and fault.reaction >= Reaction.STOP):
+                what = "an emergency stop" if loop.state is State.ESTOP else (
+                    f"the fault {fault.code} (reaction {fault.reaction.name.lower()})")
+                raise CommandRefused("not_permitted", f"a host may not clear {what}: an operator "
+                                     "resets it with stewartctl reset")
+        elif cmd == "engage" and not self._host_engage:
+            raise CommandRefused("not_permitted", "engage from a host is off ([host] "
+                                 "allow_engage = false): engage with stewartctl engage")
+
+    def _stream_rules(self, peer) -> None:
+        """One owner per stream: from its first accepted setpoint until the stream ends (park,
+        stop, a move, a fault, the host timeout), another peer's setpoints are refused
+        ``not_owner`` and touch nothing (not even the host watch). A host restarted on another
+        port takes over when it is the owner's address and user and the owner has been silent
+        for ``takeover_s`` (or its state is gone)."""
+        owner = self._owner
+        now = time.monotonic()
+        if owner is None or not self.loop.streaming or owner.client_id == peer.client_id:
+            if owner is not None and owner.client_id == peer.client_id:
+                self._owner_seen_s = now
+            else:
+                self._owner, self._owner_seen_s = peer, now
+            return
+        ep = self._endpoints.get(owner.endpoint)
+        gone = ep is not None and not ep.is_connected(owner.client_id)
+        same = (peer.host and owner.host and peer.uid == owner.uid
+                and peer.address.rpartition(":")[0] == owner.address.rpartition(":")[0])
+        if same and (gone or now - self._owner_seen_s >= self.takeover_s):
+            log.info("stream_taken_over", old=owner.address, new=peer.address, uid=peer.uid)
+            self._owner, self._owner_seen_s = peer, now
+            return
+        self.not_owner += 1
+        raise CommandRefused("not_owner", f"another {'host' if owner.host else 'client'} "
+                             f"({owner.address or f'uid {owner.uid}'}) holds the stream: it "
+                             "ends when that one parks, stops or times out")
 
     def _accepted(self, cmd: str, peer, ticket: int | None = None) -> Mapping | Deferred:
         log.info("command_accepted", cmd=cmd, uid=peer.uid, endpoint=peer.endpoint,

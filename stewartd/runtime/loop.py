@@ -42,7 +42,7 @@ from stewartd.control.trajectory import (
 from stewartd.errors import StewartdError
 from stewartd.interfaces.recording import LINK_ERROR_KINDS
 from stewartd.rig.kinematics import inverse
-from stewartd.rig.workspace import pose_accepted
+from stewartd.rig.workspace import pose_accepted, pose_refusal
 from stewartd.runtime.planner import InlinePlanner, PlanRefused
 from stewartd.runtime.supervisor import (
     FAULT_CODES,
@@ -589,10 +589,9 @@ class ControlLoop:
 
     def _setpoint(self, pose, interpolate: bool) -> None:
         pose = np.asarray(pose, dtype=float)
-        y = pose_accepted(self.rig, pose)  # the cheap accept path (None: check_move says why)
-        if y is None:
-            check_move(self.rig, pose)  # refuses, saying which limit
-            y = self.rig.solver.inverse(pose)
+        y = pose_accepted(self.rig, pose)  # the cheap accept path (None: refused, and why)
+        if y is None:  # the why on the single-pose path too: a refusal costs what a check does
+            raise CommandRejected(f"pose refused: {pose_refusal(self.rig, pose)}")
         # measured from where the platform is commanded now (the rate-limited setpoint), not
         # from the last target: a burst of steps cannot run ahead of the platform
         ref = self._y_sp if self._y_sp is not None else self.y_m

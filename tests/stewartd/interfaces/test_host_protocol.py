@@ -231,7 +231,7 @@ def test_bad_magic():
     assert (err.reason, err.field) == (Reason.BAD_MAGIC, "magic")
 
 
-@pytest.mark.parametrize("version", [0, 2, 255])
+@pytest.mark.parametrize("version", [0, 3, 255])
 def test_wrong_version(version):
     err = refused(by_hand(1, 1, 1, bytes(24), version=version))
     assert (err.reason, err.field) == (Reason.WRONG_VERSION, "version")
@@ -526,3 +526,78 @@ def test_document_holds_the_budget_and_the_tables():
         assert f"| {i} | `{code}` |" in text, code
     for i, state in enumerate(hp.STATES):
         assert f"| {i} | `{state}` |" in text, state
+
+
+# ---------------------------------------------------------------------------------------------
+# Version 2: the host key's tag (issue 19)
+
+KEY = bytes.fromhex("00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff")
+
+
+def test_a_tagged_datagram_by_hand():
+    """The tag is HMAC-SHA256 (RFC 2104) of every byte before it, its first 16 bytes: built
+    here with hashlib alone, not the module's helper."""
+    import hashlib
+
+    data = hp.encode(Kind.POSE, 5, 6, (0.1, 0, 0, 0, 0, 0), key=KEY)
+    assert len(data) == hp.SIZES_V2[Kind.POSE] == 60 and data[4] == hp.AUTH_VERSION
+    body = data[:-16]
+    inner = hashlib.sha256(bytes(b ^ 0x36 for b in KEY.ljust(64, b"\0")) + body).digest()
+    outer = hashlib.sha256(bytes(b ^ 0x5C for b in KEY.ljust(64, b"\0")) + inner).digest()
+    assert data[-16:] == outer[:16]
+    p = hp.decode(data, KEY, require_key=True)
+    assert (p.kind, p.sequence, p.timestamp_ns) == (Kind.POSE, 5, 6)
+
+
+@pytest.mark.parametrize("what", ["v1 where a key is required", "another key", "a bit flipped",
+                                  "v2 without a key"])
+def test_what_is_not_tagged_with_the_key_is_unauthenticated(what):
+    v2 = hp.encode(Kind.ESTOP, 1, 2, key=KEY)
+    data, key = {
+        "v1 where a key is required": (hp.encode(Kind.ESTOP, 1, 2), KEY),
+        "another key": (hp.encode(Kind.ESTOP, 1, 2, key=bytes(32)), KEY),
+        "a bit flipped": (v2[:9] + bytes([v2[9] ^ 1]) + v2[10:], KEY),
+        "v2 without a key": (v2, None),
+    }[what]
+    with pytest.raises(HostProtocolError) as err:
+        hp.decode(data, key, require_key=key is not None)
+    assert err.value.reason is Reason.UNAUTHENTICATED
+    assert err.value.sequence is None  # nothing of an unauthenticated header is trusted
+
+
+def test_tagged_replies_are_believed_only_with_the_key():
+    r = Reply(sequence=1, timestamp_ns=2, answered_sequence=3, answered_kind=1,
+              status=Status.ACCEPTED, reason=Reason.NONE, host_timestamp_ns=4, state="ENGAGED")
+    data = encode_reply(r, KEY)
+    assert len(data) == hp.SIZES_V2[Kind.REPLY] == 108
+    assert decode_reply(data, KEY).state == "ENGAGED"
+    with pytest.raises(HostProtocolError):
+        decode_reply(encode_reply(r), KEY)  # an untagged (forged) reply
+
+
+def test_a_timestamp_far_ahead_leaves_the_baseline_and_a_jumped_clock_is_rebased():
+    m = LatenessMonitor(max_delay_s=0.010)
+    period = 10**7
+    t = [m.classify(k * period, k * period + 1000) for k in range(10)]
+    assert set(t) == {hp.Timing.ON_TIME}
+    assert m.classify(10 * period + 3600 * 10**9, 10 * period) is hp.Timing.AHEAD
+    assert m.classify(11 * period, 11 * period + 1000) is hp.Timing.ON_TIME  # not locked out
+    # the host's clock jumps 10 s back and stays there: two refused, the third rebased
+    back = 10 * 10**9
+    got = [m.classify(k * period - back, k * period + 1000) for k in range(12, 16)]
+    assert got == [hp.Timing.LATE, hp.Timing.LATE, hp.Timing.REBASED, hp.Timing.ON_TIME]
+
+
+def test_a_count_restarted_near_its_old_one_is_recognised():
+    """A host that sent 500 packets and restarts at 0 on the same port: 500 behind, inside the
+    reorder window, but a run from below RESTART_FROM is a new count's start."""
+    t = SequenceTracker()
+    for seq in range(500):
+        t.classify(seq)
+    assert [t.classify(s) for s in (0, 1, 2, 3)] == [
+        Arrival.REORDERED, Arrival.REORDERED, Arrival.RESTART, Arrival.NEW]
+    t2 = SequenceTracker()
+    for seq in range(500):
+        t2.classify(seq)
+    # three consecutive old packets from the middle of the count are reordering, not a restart
+    assert [t2.classify(s) for s in (400, 401, 402)] == [Arrival.REORDERED] * 3

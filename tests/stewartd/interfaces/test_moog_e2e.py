@@ -53,7 +53,7 @@ def daemon(tmp_path_factory):
     d = tmp_path_factory.mktemp("moog")
     rig = d / "motion-bed-moog.toml"
     rig.write_text((REPO_ROOT / "config/motion-bed.toml").read_text()
-                   + '\n[host]\nenabled = true\nprotocol = "moog"\n')
+                   + '\n[host]\nenabled = true\nprotocol = "moog"\nallow_engage = true\n')
     port = free_udp_port()
     sock = d / "s.sock"
     proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(rig),

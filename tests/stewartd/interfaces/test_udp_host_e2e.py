@@ -32,11 +32,16 @@ CONFIG = "config/prototype.toml"
 
 
 
-class Host:
-    """A host on one UDP socket: numbered datagrams, their replies."""
+#: the host key of this module's daemon ([host] key_file)
+KEY = bytes.fromhex("5f1e" * 16)
 
-    def __init__(self, target, bind="127.0.0.1"):
+
+class Host:
+    """A host on one UDP socket: numbered datagrams tagged with the key, their replies."""
+
+    def __init__(self, target, bind="127.0.0.1", key=KEY):
         self.target = target
+        self.key = key
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((bind, 0))
         self.sock.settimeout(0.5)
@@ -49,7 +54,7 @@ class Host:
         if seq is None:
             self.seq += 1
             seq = self.seq
-        self.send_raw(hp.encode(kind, seq, time.monotonic_ns(), values))
+        self.send_raw(hp.encode(kind, seq, time.monotonic_ns(), values, self.key))
         return seq
 
     def reply(self, timeout=0.5) -> hp.Reply | None:
@@ -58,7 +63,7 @@ class Host:
             data, _ = self.sock.recvfrom(512)
         except TimeoutError:
             return None
-        return hp.decode_reply(data)
+        return hp.decode_reply(data, self.key)
 
     def ask(self, kind, values=(), seq=None) -> hp.Reply:
         sent = self.send(kind, values, seq)
@@ -92,11 +97,17 @@ class Host:
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    sock = tmp_path_factory.mktemp("udp") / "s.sock"
+    d = tmp_path_factory.mktemp("udp")
+    sock = d / "s.sock"
     port = free_udp_port()
-    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", CONFIG,
-                             "--socket", str(sock), "--clock", "realtime",
-                             "--host-udp", f"127.0.0.1:{port}"],
+    key_file = d / "host.key"
+    key_file.write_text(KEY.hex() + "\n")
+    key_file.chmod(0o640)
+    config = d / "prototype-host.toml"
+    config.write_text((REPO_ROOT / CONFIG).read_text() + f'\n[host]\nenabled = true\nport = {port}\n'
+                      f'key_file = "{key_file}"\nallow_engage = true\n')
+    proc = subprocess.Popen([sys.executable, "-m", "stewartd.cli.daemon", "--config", str(config),
+                             "--socket", str(sock), "--clock", "realtime"],
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     host = Host(("127.0.0.1", port))
     try:
@@ -207,39 +218,57 @@ def test_1c_length_packets_are_followed_as_the_pose_they_give(rig):
 def test_2_malformed_duplicate_and_reordered_datagrams_are_counted_and_change_nothing(rig):
     proc, sock, host = rig
     before = host.ask(hp.Kind.STATUS)
-    good = hp.encode(hp.Kind.POSE, host.seq + 1, time.monotonic_ns(), (0, 0, 0.01, 0, 0, 0))
-    import zlib
+    good = hp.encode(hp.Kind.POSE, host.seq + 1, time.monotonic_ns(), (0, 0, 0.01, 0, 0, 0), KEY)
 
-    def crc(body: bytes) -> bytes:  # a datagram whose checksum holds
-        return body + zlib.crc32(body).to_bytes(4, "little")
+    def tagged(body: bytes) -> bytes:  # a datagram whose tag holds
+        return body + hp.tag(KEY, body)
 
-    bad_crc = good[:-1] + bytes([good[-1] ^ 0xFF])
+    bad_tag = good[:-1] + bytes([good[-1] ^ 0xFF])
     short = good[:10]  # not even a header
-    wrong_size = crc(good[:-8])  # a pose packet one float short, its checksum right
+    wrong_size = tagged(good[:-20])  # a pose packet one float short, its tag right
     wrong_version = good[:4] + bytes([9]) + good[5:]
-    body = bytearray(good[:-4])
+    v1 = hp.encode(hp.Kind.ESTOP, host.seq + 1, time.monotonic_ns())  # unauthenticated
+    body = bytearray(good[:-16])
     body[hp.HEADER.size + 8: hp.HEADER.size + 12] = b"\x00\x00\xc0\x7f"  # heave: float32 NaN
-    cases = [(bad_crc, hp.Reason.BAD_CHECKSUM), (short, hp.Reason.MALFORMED_LENGTH),
-             (wrong_size, hp.Reason.MALFORMED_LENGTH), (wrong_version, hp.Reason.WRONG_VERSION),
-             (crc(bytes(body)), hp.Reason.NON_FINITE), (b"\x00" * 300, hp.Reason.OVERSIZED)]
-    for data, reason in cases:
+    for data in (bad_tag, short, wrong_size, wrong_version, tagged(bytes(body)), b"\x00" * 300,
+                 b"\x00", v1):
         host.send_raw(data)
-        r = host.reply(1.0)
-        assert r is not None and r.status is hp.Status.REFUSED and r.reason is reason, (reason, r)
+        assert host.reply(0.5) is None  # none of them is answered
     seq = host.send(hp.Kind.POSE, (0, 0, 0, 0, 0, 0))
     assert host.reply(1.0).status is hp.Status.ACCEPTED
     r = host.ask(hp.Kind.POSE, (0, 0, 0.01, 0, 0, 0), seq=seq)  # the same number again
     assert r.status is hp.Status.REFUSED and r.reason is hp.Reason.DUPLICATE
     r = host.ask(hp.Kind.POSE, (0, 0, 0.01, 0, 0, 0), seq=seq - 5)  # an old one
     assert r.status is hp.Status.REFUSED and r.reason is hp.Reason.REORDERED
+    r = host.ask(hp.Kind.LENGTH, (0.0, 1.0, 1.0, 1.0, 1.0, 1.0))  # absurd, finite: a refusal
+    assert r.status is hp.Status.REFUSED and r.reason is hp.Reason.OUT_OF_WORKSPACE
     after = host.ask(hp.Kind.STATUS)
     assert after.state == "ENGAGED" and not after.faults
-    # nothing of the refused 10 mm heave reached the platform
+    # nothing of the refused 10 mm heave (nor the unauthenticated estop) reached the platform
     assert abs(after.pose[2] - before.pose[2]) < 1e-3
     counters = next(iter(daemon_status(sock)["hosts"].values()))
-    assert counters["malformed"] == {"oversized": 1, "malformed_length": 2, "wrong_version": 1,
-                                     "bad_checksum": 1, "non_finite": 1}
+    assert counters["malformed"] == {"oversized": 1, "malformed_length": 3, "wrong_version": 1,
+                                     "non_finite": 1, "unauthenticated": 2}
     assert counters["duplicate"] >= 1 and counters["reordered"] >= 1
+    assert counters["refused"].get("internal_error", 0) == 0
+
+
+def test_2b_a_second_host_is_not_the_streams_owner(rig):
+    """Another host with the key, on another port, streaming while the first holds the stream:
+    refused not_owner, nothing of it followed."""
+    proc, sock, host = rig
+    r = host.ask(hp.Kind.POSE, (0, 0, 0, 0, 0, 0))
+    assert r.status is hp.Status.ACCEPTED
+    other = Host(host.target)
+    try:
+        r = other.ask(hp.Kind.POSE, (0, 0, 0.005, 0, 0, 0))
+        assert r.status is hp.Status.REFUSED and r.reason is hp.Reason.NOT_OWNER, r
+        r = host.ask(hp.Kind.POSE, (0, 0, 0, 0, 0, 0))
+        assert r.status is hp.Status.ACCEPTED
+    finally:
+        other.close()
+    time.sleep(0.3)
+    assert abs(host.ask(hp.Kind.STATUS).pose[2]) < 1e-3
 
 
 def test_3_a_host_outside_the_allowlist_is_ignored(rig):
@@ -255,10 +284,10 @@ def test_3_a_host_outside_the_allowlist_is_ignored(rig):
         stranger.close()
     st = daemon_status(sock)
     # its estop did nothing (the allowed host's silence may have faded the platform by now:
-    # host_timeout, the next test's subject; never an estop)
+    # host_timeout, the next test's subject; never an estop); the kernel's filter dropped it
+    # before the endpoint saw it
     assert st["state"] != "ESTOP" and not st["dump_open"]
     assert all(f["code"] == "host_timeout" for f in st["faults"])
-    assert next(iter(st["hosts"].values()))["foreign"] >= 1
 
 
 def test_4_a_silent_host_fades_the_platform_and_latches_host_timeout(rig):
@@ -284,11 +313,28 @@ def test_5_stewartctl_host_test_finds_the_daemon_conformant(rig):
     """The conformance tool against the same daemon (it resets the last test's fault, engages,
     and runs every check, the silence past the host timeout last)."""
     proc, sock, host = rig
+    key_file = sock.parent / "host.key"
     p = subprocess.run([sys.executable, "-m", "stewartd.cli.stewartctl", "host-test", "--target",
-                        f"{host.target[0]}:{host.target[1]}", "--timeout-test"],
+                        f"{host.target[0]}:{host.target[1]}", "--timeout-test",
+                        "--key-file", str(key_file)],
                        cwd=REPO_ROOT, capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "16/16 checks pass" in p.stdout and "FAIL" not in p.stdout
+    assert "19/19 checks pass" in p.stdout and "FAIL" not in p.stdout
+
+
+def test_6_after_an_estop_from_the_socket_no_datagram_leaves_estop(rig):
+    proc, sock, host = rig
+    p = subprocess.run([sys.executable, "-m", "stewartd.cli.stewartctl", "--socket", str(sock),
+                        "estop"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0, p.stderr
+    host.wait_state("ESTOP", 10)
+    for kind in (hp.Kind.RESET, hp.Kind.ENGAGE, hp.Kind.PARK, hp.Kind.STOP, hp.Kind.POSE,
+                 hp.Kind.RESET):
+        r = host.ask(kind, (0,) * 6 if kind is hp.Kind.POSE else ())
+        assert r.state == "ESTOP" and r.status is hp.Status.REFUSED, (kind, r)
+    assert host.ask(hp.Kind.RESET).reason is hp.Reason.NOT_PERMITTED
+    time.sleep(0.3)
+    assert daemon_status(sock)["state"] == "ESTOP"
 
 
 def test_host_test_against_nothing_fails_its_first_check():
