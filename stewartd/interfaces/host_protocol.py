@@ -704,6 +704,7 @@ class HostCounters:
     unverified: int = 0  #: dropped while the owner look-up of the poll was spent on another
     evicted: int = 0  #: hosts' state dropped for a newer host (``max_hosts``)
     forgotten: int = 0  #: hosts' state freed after their silence (``forget_after_s``)
+    stale: int = 0  #: queued while the daemon started: dropped unread
     replies: int = 0
     malformed: list[int] = field(default_factory=_per_reason)  #: by reason, refused by decode
     refused: list[int] = field(default_factory=_per_reason)  #: by reason, refused afterwards

@@ -33,6 +33,7 @@ class Check:
 class HostTestReport:
     target: str
     checks: list[Check] = field(default_factory=list)
+    version: int = hp.PROTOCOL_VERSION  #: the protocol version the test spoke
 
     @property
     def passed(self) -> bool:
@@ -44,7 +45,7 @@ class HostTestReport:
     def format(self) -> str:
         w = max(len(c.name) for c in self.checks) if self.checks else 10
         lines = [f"host-test against {self.target} (docs/host-protocol.md, version "
-                 f"{hp.PROTOCOL_VERSION})"]
+                 f"{self.version})"]
         for c in self.checks:
             lines.append(f"  {'PASS' if c.passed else 'FAIL'}  {c.name:{w}s}  expected {c.expected}; got {c.got}")
         n = sum(c.passed for c in self.checks)
@@ -137,7 +138,8 @@ def run(target: tuple[str, int], *, stream_hz: float = 60.0, timeout_test: bool 
     """``key``: the daemon's host key (``[host] key_file``; None for a daemon with
     ``require_key = false``). Where hosts may not engage (``[host] allow_engage = false``) or
     reset, the test waits ``engage_wait_s`` for an operator to engage with stewartctl."""
-    report = HostTestReport(f"{target[0]}:{target[1]}")
+    report = HostTestReport(f"{target[0]}:{target[1]}",
+                            version=hp.AUTH_VERSION if key is not None else hp.PROTOCOL_VERSION)
     host = HostClient(target, bind, key)
     try:
         _run(host, report, stream_hz, timeout_test, host_timeout_s, engage_wait_s)
@@ -234,8 +236,11 @@ def _run(host: HostClient, report: HostTestReport, hz: float, timeout_test: bool
                                  time.monotonic_ns(), key=bytes(32)))]
     for name, data in malformed:
         host.send_raw(data)
-        r = host.answer_to(None, 0.5)
+        r = host.answer_to(None, 0.3)
         report.add(f"{name} is dropped", "not answered", _describe(r), r is None)
+        # the stream goes on between them (a dropped datagram is not the host's presence:
+        # ten silent waits would add up to the host timeout)
+        host.ask(hp.Kind.POSE, (0, 0, 0, 0, 0, 0), timeout=0.3)
     after = host.ask(hp.Kind.STATUS)
     moved = (abs(after.pose[2] - before.pose[2]) if after is not None and before is not None
              else math.inf)

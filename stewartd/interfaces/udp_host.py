@@ -18,8 +18,8 @@ state, the latched faults, the measured pose and leg lengths, and what became of
 - **how much**: at most ``max_datagrams_per_cycle`` datagrams of admitted hosts are handled in
   one poll (a foreign or refused sender's do not count against them, up to ``MAX_READS``
   reads), and each one only while what is left of the poll's budget holds what a datagram
-  has cost (a decaying maximum), the first of the poll included: the rest wait in the
-  kernel's buffer for the next cycle;
+  has cost (a maximum that decays by datagram and by poll, within 5-500 us), the first of the
+  poll included: the rest wait in the kernel's buffer for a later cycle;
 - **what**: every datagram is decoded in full before anything acts on it
   (:func:`host_protocol.decode`: size, magic, version, checksum or tag, kind, finite values);
   a malformed one is counted and not answered (no reply to a datagram whose sender may be
@@ -84,8 +84,13 @@ _REFUSAL_REASONS = {"refused": hp.Reason.WRONG_STATE, "rejected": hp.Reason.OUT_
 MAX_READS = 256
 #: what a datagram is assumed to cost before one has been measured (s)
 INITIAL_COST_S = 60e-6
-#: how fast the measured cost's maximum decays, per datagram (a slow one is not held for ever)
+#: how fast the measured cost's maximum decays, per datagram and per poll (a slow one is not
+#: held for ever: a datagram waits at most some 50 polls for a budget that holds it)
 COST_DECAY = 0.999
+POLL_DECAY = 0.99
+#: the cost estimate's bounds (s): a command that cost more (an engage's plan) is not held
+#: against every datagram after it
+MIN_COST_S, MAX_COST_S = 5e-6, 500e-6
 #: a sender's owner, once looked up, is not asked about again for this long (ns), and so
 #: many senders' verdicts are remembered at most
 VERDICT_NS = 1_000_000_000
@@ -198,6 +203,22 @@ class UdpHostEndpoint(Endpoint):
     def close(self) -> None:
         self._sock.close()
 
+    def discard_queued(self, limit: int = 100_000) -> int:
+        """Drop what waits in the receive queue, unread (the daemon, as its loop starts: a
+        host's datagrams queued while stewartd started are stale, and the first of them would
+        set its lateness baseline seconds late). How many were dropped (``stale``)."""
+        n = 0
+        while n < limit:
+            try:
+                self._sock.recv_into(self._buf)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # an ICMP error from an earlier reply
+                pass
+            n += 1
+        self.counters.stale += n
+        return n
+
     @property
     def hosts(self) -> int:
         """How many hosts the endpoint keeps state for."""
@@ -213,6 +234,7 @@ class UdpHostEndpoint(Endpoint):
         sock, buf = self._sock, self._buf
         handled = reads = 0
         self._lookup_done = False
+        self._cost_s = max(MIN_COST_S, self._cost_s * POLL_DECAY)
         now_ns = time.monotonic_ns()
         if now_ns >= self._next_sweep_ns:
             self._forget_silent(now_ns)
@@ -246,7 +268,7 @@ class UdpHostEndpoint(Endpoint):
                 if self._on_internal_error is not None:
                     host = self._hosts.get(addr)
                     self._on_internal_error(self.name, err, host.peer if host else None)
-            cost = perf() - start - self._lookup_s
+            cost = min(perf() - start - self._lookup_s, MAX_COST_S)
             decayed = self._cost_s * COST_DECAY
             self._cost_s = cost if cost > decayed else decayed
         stats.elapsed_s = perf() - t0

@@ -385,9 +385,9 @@ class Daemon:
             self._commands += 1  # a command may change what status says: no stale snapshot
         if handler is None:
             raise CommandRefused("unsupported", f"command {cmd} is not served by this daemon yet")
-        if peer.host:
+        if peer is not None and peer.host:  # (None: the front-end's read-only snapshots)
             self._host_rules(cmd)
-        stream = cmd in _STREAM
+        stream = cmd in _STREAM and peer is not None
         if stream:
             self._stream_rules(peer)
         try:
@@ -777,6 +777,12 @@ class Daemon:
         signal.signal(signal.SIGINT, self.request_stop)
         got = try_realtime(self.priority, self.cpu) if self.clock == "realtime" else {}
         log.info("loop_started", clock=self.clock, rate_hz=self.rig.loop.rate_hz, **got)
+        for ep in self.endpoints:  # what a host sent while stewartd started is stale now
+            discard = getattr(ep, "discard_queued", None)
+            n = discard() if discard is not None else 0
+            if n:
+                log.info("host_datagrams_discarded", endpoint=ep.name, datagrams=n,
+                         reason="queued while stewartd started")
         gc.collect()
         gc.freeze()
         gc.disable()

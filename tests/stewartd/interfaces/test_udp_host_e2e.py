@@ -121,7 +121,7 @@ def rig(tmp_path_factory):
 def test_1_the_host_engages_and_its_pose_stream_is_tracked(rig):
     proc, sock, host = rig
     r = host.ask(hp.Kind.ENGAGE)
-    assert r.status is hp.Status.ACCEPTED and r.state == "ENGAGING", r
+    assert r.status is hp.Status.ACCEPTED and r.state == "ENGAGING", (r.reason, r.state)
     host.wait_state("ENGAGED", 30)
     time.sleep(0.5)  # the end of the engage's settle
     amp, f, rate = math.radians(1.0), 0.5, 60.0
@@ -233,9 +233,12 @@ def test_2_malformed_duplicate_and_reordered_datagrams_are_counted_and_change_no
     for data in (bad_tag, short, wrong_size, wrong_version, tagged(bytes(body)), b"\x00" * 300,
                  b"\x00", v1):
         host.send_raw(data)
-        assert host.reply(0.5) is None  # none of them is answered
+        assert host.reply(0.15) is None  # none of them is answered
+        # (the stream goes on between them: a malformed datagram is not the host's presence)
+        assert host.ask(hp.Kind.POSE, (0, 0, 0, 0, 0, 0)).status is hp.Status.ACCEPTED
     seq = host.send(hp.Kind.POSE, (0, 0, 0, 0, 0, 0))
-    assert host.reply(1.0).status is hp.Status.ACCEPTED
+    r = host.reply(1.0)
+    assert r.status is hp.Status.ACCEPTED, (r.reason, r.state)
     r = host.ask(hp.Kind.POSE, (0, 0, 0.01, 0, 0, 0), seq=seq)  # the same number again
     assert r.status is hp.Status.REFUSED and r.reason is hp.Reason.DUPLICATE
     r = host.ask(hp.Kind.POSE, (0, 0, 0.01, 0, 0, 0), seq=seq - 5)  # an old one
