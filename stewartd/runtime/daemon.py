@@ -300,7 +300,10 @@ class Daemon:
         self._snapshots: dict[str, tuple] = {}  # read-only replies: name -> (key, encoded)
         self._commands = 0  # commands dispatched other than read-only ones
         #: releases large mappings (plans, run records) a bounded piece a cycle, in the slack
-        self.releaser = getattr(loop.planner, "releaser", None) or shm.Releaser()
+        # (the planner's own when it has one: its plans are queued there. Not ``or``: a
+        # Releaser with nothing queued is falsy, and a second one here left every plan mapped)
+        planner_releaser = getattr(loop.planner, "releaser", None)
+        self.releaser = planner_releaser if planner_releaser is not None else shm.Releaser()
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
         self._stop = False
         self._ready_sent = False

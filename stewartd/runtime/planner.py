@@ -7,7 +7,11 @@ fault by itself. So the daemon plans in a child process (:class:`ProcessPlanner`
 before the loop, at normal priority, on whatever core is free: the loop submits a request and
 polls for the answer in later cycles, holding where it is meanwhile. The result travels as one
 ``.npy`` file in shared memory (``/dev/shm``), mapped by the loop (no copy, no pickling of
-megabytes) and unlinked at once; the design (a few small arrays) is pickled on the pipe.
+megabytes); the design (a few small arrays) is pickled on the pipe. When the loop drops the
+plan (it finished, was replaced, or a stop, fault, reset or estop cut it short) the daemon's
+:class:`~stewartd.runtime.shm.Releaser` unmaps it a piece a cycle in the slack and hands the
+file back, and this process unlinks it (freeing its pages here, not in the loop); at its own
+end (the daemon's exit, or death) it removes every plan file of its own still there.
 
 :class:`InlinePlanner` plans at once in the caller's thread: for ``stewartctl sim``, the tests
 and the daemon's lockstep clock, where nothing waits on a deadline and the same cycle must give
@@ -302,6 +306,14 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
         except OSError:
             pass
     rig.solver  # noqa: B018 (build the cached solver before the first request)
+    made: set[str] = set()  # this process's plan files the daemon has not handed back yet
+    try:
+        _serve(conn, rig, made)
+    finally:  # the daemon's exit (or death): every plan file of ours goes, mapped or not
+        InlinePlanner.discard(None, made)
+
+
+def _serve(conn, rig, made: set[str]) -> None:  # pragma: no cover (runs in the child)
     while True:
         try:
             request = conn.recv()
@@ -318,6 +330,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
             continue
         if request[0] == "discard":
             InlinePlanner.discard(None, request[1])
+            made.difference_update(request[1])
             continue
         _, ticket, profile, controller_name = request
         path = None
@@ -330,10 +343,12 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
                 for j, name in enumerate(_FIELDS[1:]):
                     table[:, 1 + 6 * j:7 + 6 * j] = getattr(traj, name)
                 path = shm.new_path("plan")  # this process's pid: stale once it is gone
+                made.add(path)
                 with open(path, "wb") as fh:
                     np.save(fh, table)
         except Exception as err:  # noqa: BLE001 (out of memory, a full /dev/shm: an answer, not a death)
             if path is not None:
+                made.discard(path)
                 try:
                     os.unlink(path)
                 except OSError:

@@ -5,7 +5,7 @@ Why: the daemon runs under ``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``,
 of a mapped plan (600 s x 1000 Hz x 37 float64 = 178 MB) is locked as the loop first touches
 it. Dropping such a mapping in one call costs tens of milliseconds (``tools/bench_release.py``,
 2-CPU VM, SCHED_FIFO): ~40-65 ms for the plan, of which the larger part is not the unmapping
-but freeing the file's pages (the plan is unlinked as soon as it is mapped, so the last unmap
+but freeing the file's pages (when the plan's file is unlinked before the unmap, the last unmap
 frees them: ~30-40 ms even when 2 % of it was touched, about as much unlocked), and ~5-8 ms for
 a run's 62 MB record (munmap of locked pages; ~4 ms unlocked). Inside a 1 kHz cycle that is a
 streak of missed deadlines, a fault by itself.

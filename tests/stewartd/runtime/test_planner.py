@@ -4,12 +4,15 @@ loop holds while it waits."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from stewartd.control.trajectory import MoveProfile
 from stewartd.runtime.loop import State
 from stewartd.runtime.planner import InlinePlanner, ProcessPlanner
+from stewartd.runtime.shm import shm_dir
 from tests.conftest import REPO_ROOT
 from tests.stewartd.runtime.test_loop import make_loop, run
 
@@ -222,3 +225,25 @@ def test_a_csv_run_is_read_and_planned_in_the_process(motion_bed, process_planne
             assert r.error is None and abs(r.traj.pose[:, 2]).max() > 0.015
         else:
             assert r.traj is None and expect in r.error, r.error
+
+
+def test_the_planning_process_removes_its_plan_files_when_it_ends(motion_bed):
+    """A plan the daemon still holds when it exits (mapped, or answered and never taken) is
+    not handed back through the releaser: the planning process removes every plan file of its
+    own at its end (before, they stayed in /dev/shm until the next start's stale-file sweep)."""
+    planner = ProcessPlanner(CONFIG.read_text(), str(CONFIG))
+    try:
+        move = MoveProfile(np.zeros(6), np.array([0, 0, 0.02, 0, 0, 0]), 1.0)
+        planner.submit(move)
+        held = planner.wait(60)  # mapped here, still held
+        assert held.error is None
+        planner.submit(move)
+        planner._drain(60)  # answered, never taken
+        paths = [p for _t, p, *_ in planner._plans]
+        child = planner._proc.pid
+        mine = [n for n in os.listdir(shm_dir()) if n.startswith(f"stewartd-{child}-plan-")]
+        assert len(mine) == 2 and len(paths) == 1
+    finally:
+        planner.close()
+    assert [n for n in os.listdir(shm_dir()) if n.startswith(f"stewartd-{child}-plan-")] == []
+    assert held.traj.y_d.shape[1] == 6  # the mapping itself stays valid (the name alone went)
