@@ -77,6 +77,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.clock == "lockstep" and args.backend != "sil":
         print("stewartd: --clock lockstep drives the simulated rig only (--backend sil)", file=sys.stderr)
         return 2
+    import signal
+
+    from stewartd.runtime.daemon import NOTED_SIGNALS
+
+    # SIGHUP, SIGUSR1 and SIGUSR2 never end the daemon, not even while it starts (the loop
+    # notes them from its first cycle on); the processes started from here inherit the
+    # ignoring until they set their own
+    for signum in NOTED_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
     configure_logging()
     import structlog
 

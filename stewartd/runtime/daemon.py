@@ -18,6 +18,14 @@ cycles, with a per-cycle budget.
 
 systemd: READY=1 after the first good cycles (STANDBY reached), WATCHDOG=1 from the loop every
 half watchdog period, STOPPING=1 on SIGTERM, which parks the platform before exit.
+
+Signals (:data:`STOP_SIGNALS`, :data:`NOTED_SIGNALS`): SIGTERM, SIGINT and SIGQUIT park the
+platform, then the process exits 0; SIGHUP, SIGUSR1 and SIGUSR2 never end it: SIGUSR1 logs a
+``summary`` now, SIGHUP and SIGUSR2 are logged as ``signal_ignored`` (the rig file is read at
+start only; nothing is re-read). A handler only sets a flag; the loop acts on it in its slack
+(``_after_cycle``), where the logging is. SIGABRT keeps its default (systemd's watchdog: a core
+dump). The front-end and planning processes ignore all six (a terminal's SIGHUP, or a Ctrl-C,
+goes to the whole process group; the daemon alone decides and closes them).
 """
 
 from __future__ import annotations
@@ -53,6 +61,16 @@ log = structlog.get_logger("stewartd")
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
+#: signals that park the platform and then end the process
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGQUIT)
+#: signals that never end the process: logged (SIGUSR1: a summary now), nothing else
+NOTED_SIGNALS = (signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2)
+#: what a noted signal's log line says
+_NOTED = {
+    signal.SIGHUP: "the rig file is read at start only: a change to it needs a restart "
+                   "(systemctl restart stewartd; the daemon parks first)",
+    signal.SIGUSR2: "SIGUSR2 has no action in stewartd",
+}
 _RELEASE_GUARD_NS = 400_000  # a release step only with this much of the period left
 #: what the endpoints may not use of what is left of the period: the cycle's own work after
 #: them (telemetry, a release step) and the wake-up's lateness (p99 70 us here, spikes more)
@@ -306,6 +324,12 @@ class Daemon:
         self.releaser = planner_releaser if planner_releaser is not None else shm.Releaser()
         self.priority, self.cpu = rig.loop.rt_priority, rig.loop.cpu
         self._stop = False
+        self._stop_signal: int | None = None  # the signal that asked for the stop, if one did
+        # noted signals: counted by the handler (the only writer), acted on by the loop up to
+        # the count it has seen (so a signal arriving while the loop acts is never lost)
+        self._raised = [0] * (max(NOTED_SIGNALS) + 1)
+        self._seen = [0] * (max(NOTED_SIGNALS) + 1)
+        self._raised_total = self._seen_total = 0
         self._ready_sent = False
         self._run = None  # the profile being run: scenario, progress, its record in /dev/shm
         self.last_run: dict | None = None
@@ -670,8 +694,36 @@ class Daemon:
             eps[(self._first + i) % n].poll(max(left, 0.0))
         return time.perf_counter() - t0
 
-    def request_stop(self, *_):
+    def request_stop(self, signum: int | None = None, _frame=None) -> None:
+        """Park, then end the loop (SIGTERM, SIGINT, SIGQUIT; or a caller). A signal handler:
+        it sets flags only, the loop logs and parks."""
+        if not self._stop and signum is not None:
+            self._stop_signal = signum
         self._stop = True
+
+    def _note_signal(self, signum: int, _frame=None) -> None:
+        """SIGHUP, SIGUSR1, SIGUSR2: counted; :meth:`_noted_signals` acts in the slack."""
+        self._raised[signum] += 1
+        self._raised_total += 1
+
+    def _noted_signals(self) -> None:
+        self._seen_total = self._raised_total
+        for signum in NOTED_SIGNALS:
+            raised = self._raised[signum]
+            if raised == self._seen[signum]:
+                continue
+            self._seen[signum] = raised
+            name = signal.Signals(signum).name
+            if signum == signal.SIGUSR1:
+                self._log_summary(signal=name)
+            else:
+                log.info("signal_ignored", signal=name, state=self.loop.state.value,
+                         reason=_NOTED[signum])
+
+    def _log_summary(self, **extra) -> None:
+        loop = self.loop
+        log.info("summary", state=loop.state.value, clients=sum(len(ep.peers) for ep in self.endpoints),
+                 subscriptions=len(self.subscriptions), **extra, **self.stats.as_dict())
 
     def _at_rest(self) -> bool:
         """Nothing under control any more: valves at null (OFF, STANDBY, ESTOP, a stopped or
@@ -704,8 +756,9 @@ class Daemon:
             log.warning("fault", code=f.code, reaction=f.reaction.name.lower(), message=f.message,
                         t_s=round(f.time_s, 3), state=loop.state.value)
         if self.stats.cycles % self._summary_every == 0:
-            log.info("summary", state=loop.state.value, clients=sum(len(ep.peers) for ep in self.endpoints),
-                     subscriptions=len(self.subscriptions), **self.stats.as_dict())
+            self._log_summary()
+        if self._raised_total != self._seen_total:
+            self._noted_signals()
         if not self._ready_sent and self.loop.state is State.STANDBY:
             self._ready_sent = True
             sd_notify("READY=1")
@@ -714,8 +767,10 @@ class Daemon:
             sd_notify("WATCHDOG=1")
 
     def run(self, max_cycles: int | None = None) -> int:
-        signal.signal(signal.SIGTERM, self.request_stop)
-        signal.signal(signal.SIGINT, self.request_stop)
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, self.request_stop)
+        for signum in NOTED_SIGNALS:
+            signal.signal(signum, self._note_signal)
         got = try_realtime(self.priority, self.cpu) if self.clock == "realtime" else {}
         log.info("loop_started", clock=self.clock, rate_hz=self.rig.loop.rate_hz, **got)
         gc.collect()
@@ -734,7 +789,9 @@ class Daemon:
                     if not parking:
                         parking = True
                         sd_notify("STOPPING=1")
-                        log.info("stopping", state=self.loop.state.value)
+                        log.info("stopping", state=self.loop.state.value,
+                                 signal=(signal.Signals(self._stop_signal).name
+                                         if self._stop_signal is not None else None))
                     if self._at_rest():
                         log.info("stopped_at_rest", state=self.loop.state.value, park_attempts=attempts)
                         break

@@ -34,9 +34,10 @@ key)`` (taken, answered later), ``("snap", name, payload)``, ``("push", client, 
 
 If the front-end process dies, the loop goes on (whatever it was doing: a host that streamed
 setpoints times out as it would on a lost connection), logs ``frontend_lost`` and starts another
-(at most one every ``RESTART_EVERY_S``). The child ignores SIGINT and SIGTERM (the unit's
-``KillMode=mixed`` signals the daemon only) and ends when its link closes: the daemon's exit,
-however it ends.
+(at most one every ``RESTART_EVERY_S``). The child ignores SIGINT, SIGTERM, SIGQUIT, SIGHUP,
+SIGUSR1 and SIGUSR2 (the unit's ``KillMode=mixed`` signals the daemon only, but a terminal's
+SIGHUP or a Ctrl-C reaches the whole process group) and ends when its link closes: the daemon's
+exit, however it ends.
 """
 
 from __future__ import annotations
@@ -782,8 +783,12 @@ def frontend_main(sock: socket.socket, socket_path: str, options: dict, max_uplo
                   avoid_cpu: int | None) -> None:  # pragma: no cover (runs in the child)
     """The front-end process: take the socket, then serve it and the link until the link
     closes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # a Ctrl-C or a terminal's SIGHUP goes to the whole process group, and a signal to this
+    # process is no one's business but the daemon's: it parks, then closes the link (the
+    # daemon's module docstring, "Signals")
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGQUIT, signal.SIGHUP,
+                   signal.SIGUSR1, signal.SIGUSR2):
+        signal.signal(signum, signal.SIG_IGN)
     from stewartd.runtime.logs import configure_logging
 
     configure_logging()

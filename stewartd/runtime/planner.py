@@ -291,10 +291,12 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
 
     from stewartd.rig.config import parse_rig
 
-    # a Ctrl-C or a SIGTERM to the process group is for the daemon, which parks and then
-    # closes this process; the planner must still be there to plan that park
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # a Ctrl-C, a terminal's SIGHUP or any signal to the process group is for the daemon,
+    # which decides (it parks, then closes this process; the daemon's module docstring,
+    # "Signals"); this process must still be there to plan what the daemon asks meanwhile
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGQUIT, signal.SIGHUP,
+                   signal.SIGUSR1, signal.SIGUSR2):
+        signal.signal(signum, signal.SIG_IGN)
     try:
         os.nice(10)  # below everything interactive; the loop is SCHED_FIFO anyway
     except OSError:
