@@ -27,6 +27,26 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def _descendants(pid: int) -> set[int]:
+    """``pid`` and every process below it (the front-end, the planning process)."""
+    parents = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as fh:
+                    parents[int(name)] = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, todo = {pid}, [pid]
+    while todo:
+        p = todo.pop()
+        for child, parent in parents.items():
+            if parent == p and child not in out:
+                out.add(child)
+                todo.append(child)
+    return out
+
+
 def ctl(sock, *args, timeout=120):
     return subprocess.run([sys.executable, "-m", "stewartd.cli.stewartctl", "--socket", str(sock), *args],
                           cwd=ROOT, capture_output=True, text=True, timeout=timeout)
@@ -75,11 +95,13 @@ def main(argv=None) -> int:
                              "--socket", str(sock), "--clock", "realtime"], cwd=ROOT,
                             stdout=log, stderr=subprocess.STDOUT)
     results = []
+    pids = {proc.pid}
     try:
         wait_for(sock, lambda st: st["state"] == "STANDBY", 120)
         if ctl(sock, "engage").returncode:
             raise RuntimeError("engage refused")
         wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 120)
+        pids = _descendants(proc.pid)  # the planning process makes the plan files
         for k in range(args.rounds):
             if k:  # a stopped run holds where it was: back to neutral, where a profile starts
                 p = ctl(sock, "move", "0", "0", "0", "0", "0", "0", "--duration", "5")
@@ -115,8 +137,8 @@ def main(argv=None) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
         log.close()
-    left = [f for f in os.listdir("/dev/shm") if f.startswith(f"stewartd-{proc.pid}-")]
-    print(f"files left in /dev/shm by the daemon: {len(left)}")
+    left = [f for f in os.listdir("/dev/shm") if f.startswith(tuple(f"stewartd-{p}-" for p in pids))]
+    print(f"files left in /dev/shm by the daemon and its planning process: {len(left)}")
     ok = all(r["stop_answered"] and not r["faults"] and r["longest_streak_after_stop"] < 50
              for r in results) and not left
     print("PASS" if ok else "FAIL")
