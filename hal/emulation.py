@@ -6,7 +6,9 @@ The plant (:class:`hal.sil.HydraulicPlant`) runs in real time, one control perio
 the valve volts of the last command from the moment it was taken. The watchdog nulls the valves
 when no command has come for ``io.watchdog_s``; each trip is kept (``watchdog_events``) and
 reported (``on_watchdog``). Faults are ``(kind, at_s, duration_s)`` on the board's clock; what
-each kind does is the transport's.
+each kind does is the transport's. An ``unplug`` with a duration is a cable pulled and put back:
+the plant goes on (its watchdog nulls the valves), the device goes away and comes back, a new
+one at the same ``link`` (a symlink, as a udev rule gives a USB adapter a stable name).
 """
 
 from __future__ import annotations
@@ -30,12 +32,16 @@ class LinkFault:
     duration_s: float = 0.0
 
     def active(self, t_s: float) -> bool:
+        """In force at board time ``t_s``. An ``unplug`` without a duration is for good; with
+        one, the board is plugged in again at its end (the device comes back at the same
+        ``link``)."""
         return self.at_s <= t_s < self.at_s + max(self.duration_s, 1e-9) or (
-            self.kind == "unplug" and t_s >= self.at_s)
+            self.kind == "unplug" and self.duration_s <= 0 and t_s >= self.at_s)
 
 
 def parse_fault(text: str) -> LinkFault:
-    """``KIND:AT_S[+DURATION_S]`` (``corrupt:5+0.5``, ``unplug:12``)."""
+    """``KIND:AT_S[+DURATION_S]`` (``corrupt:5+0.5``, ``unplug:12`` for good, ``unplug:12+3``
+    plugged in again after 3 s)."""
     kind, _, when = text.partition(":")
     at, _, dur = when.partition("+")
     if kind not in FAULT_KINDS:
@@ -71,6 +77,7 @@ class EmulatedBoard:
         self._plant_t = 0.0
         self.commands = self.samples = 0
         self.unplugged = False
+        self.unplugs = 0
         #: (last command, valves nulled) board times of each watchdog trip
         self.watchdog_events: list[tuple[float, float]] = []
         self.on_watchdog = None  # called with the same two times
@@ -104,6 +111,17 @@ class EmulatedBoard:
             except OSError:
                 pass
 
+    def _unplugged(self) -> None:
+        """The device has gone away: what was on its way to or from the host is lost."""
+        self.unplugged = True
+        self.unplugs += 1
+        self._events = [e for e in self._events if e[2] not in ("deliver", "take")]
+        heapq.heapify(self._events)
+
+    def _replugged(self) -> None:
+        """A transport's hook: the device is back (after an unplug with a duration)."""
+        self.unplugged = False
+
     def _at(self, due: float, kind: str, data=None) -> None:
         self._order += 1
         heapq.heappush(self._events, (due, self._order, kind, data))
@@ -123,6 +141,19 @@ class EmulatedBoard:
 
     def _fault(self, kind: str, t: float) -> bool:
         return any(f.kind == kind and f.active(t) for f in self.faults)
+
+    def _unplugged_for_good(self, t: float) -> bool:
+        return any(f.kind == "unplug" and f.duration_s <= 0 and f.active(t) for f in self.faults)
+
+    def _while_unplugged(self, now: float) -> bool:
+        """One step of an unplug at board time ``now``: the device goes (the first step), the
+        plant goes on. False when the unplug is for good (the emulator ends)."""
+        if not self.unplugged:
+            self._unplugged()
+        if self._unplugged_for_good(now):
+            return False
+        self._step_plant(now)
+        return True
 
     def _codes(self) -> list[int]:
         return self._conv.ad_codes(self.plant.read())

@@ -26,7 +26,8 @@ Faults (``KIND:AT_S[+DURATION_S]`` on the board's clock): ``corrupt`` (a sample 
 short: what a CAN controller would never pass, so the host's framing check must catch it),
 ``drop`` (no sample for a trigger), ``repeat`` (a sample frame sent twice), ``stall`` (the board
 takes and sends nothing; its watchdog acts), ``unplug`` (the adapter goes away: the pty is
-closed, or the virtual bus shut down).
+closed, or the board leaves the virtual bus; with a duration it comes back at its end, a new pty
+at ``link`` or the same virtual channel, while the plant has gone on all along).
 """
 
 from __future__ import annotations
@@ -216,8 +217,14 @@ class CanBoardEmulator(EmulatedBoard):
             if duration_s is not None and now >= duration_s:
                 break
             if self._fault("unplug", now):
-                self.unplugged = True
-                break
+                if not self.unplugged:
+                    self._disconnect()
+                if not self._while_unplugged(now):
+                    break
+                time.sleep(max(0.0, self._next_due() - (time.monotonic() - t0)))
+                continue
+            if self.unplugged:
+                self._replugged()
             self._step_plant(now)
             for kind, data in self._due(now):
                 if kind == "deliver":
@@ -231,6 +238,28 @@ class CanBoardEmulator(EmulatedBoard):
                 for can_id, data in frames:
                     self._at(self._on_bus(arrived, len(data)), "take", (can_id, data))
         self.close()
+
+    def _disconnect(self) -> None:
+        """The adapter goes away: off the virtual bus, or its pty closed."""
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+        self._close_pty()
+        self.open = False
+
+    def _replugged(self) -> None:
+        """Plugged in again: on the same virtual channel, or a new pty at ``link``."""
+        super()._replugged()
+        self._command_part.clear()
+        self._bus_free_t = 0.0
+        if self.transport == "virtual":
+            import can
+
+            self._bus = can.Bus(interface="virtual", channel=self.device, receive_own_messages=False)
+            self.open = True
+        else:
+            self._open_pty(self.link)
+            self._line = bytearray()
 
     def close(self) -> None:
         if self._bus is not None:

@@ -13,8 +13,9 @@ for ``io.watchdog_s`` and says so in the sample flags until the next command.
 Fault injection (``faults``, each ``(kind, at_s, duration_s)`` on the board's clock): ``corrupt``
 (sample frames fail their CRC), ``drop`` (no sample for a command), ``repeat`` (the sample
 repeats the previous sequence number), ``stall`` (the board takes nothing and sends nothing;
-the plant goes on and its watchdog acts), ``unplug`` (the device goes away: the pty's master
-is closed, the host reads EIO).
+the plant goes on and its watchdog acts), ``unplug`` (the device goes away: the pty is closed,
+the host reads EIO, and ``link`` is removed; with a duration, a new pty comes back at its end,
+``link`` pointing to it, while the plant has gone on all along).
 
 Run it as a process with ``tools/board-emulator`` (it prints the device path to give
 ``stewartd --device``), or in a thread for tests (:meth:`BoardEmulator.run` with a stop event).
@@ -103,8 +104,15 @@ class BoardEmulator(EmulatedBoard):
             if duration_s is not None and now >= duration_s:
                 break
             if self._fault("unplug", now):
-                self.unplugged = True
-                break
+                if not self.unplugged:
+                    self._close_pty()
+                if not self._while_unplugged(now):
+                    break
+                time.sleep(max(0.0, self._next_due() - (time.monotonic() - t0)))
+                continue
+            if self.unplugged:
+                self._replugged()
+                fd = self.master
             self._step_plant(now)  # the plant on the board's clock, the last command's valves
             for kind, data in self._due(now):
                 if kind == "deliver":
@@ -134,6 +142,13 @@ class BoardEmulator(EmulatedBoard):
                 except OSError:
                     pass
         self.close()
+
+    def _replugged(self) -> None:
+        """Plugged in again: a new pty at ``link``, a line with nothing on it."""
+        super()._replugged()
+        self._open_pty(self.link)
+        self._reader = p.FrameReader()
+        self._line_free_t = 0.0
 
     def close(self) -> None:
         self._close_pty()
