@@ -22,7 +22,10 @@ itself). Never an old sample: a read that has not all of its frames by then rais
 ``stale``; before each trigger the receive queue is emptied, so that an old frame cannot pass for
 a new one when the 4-bit sequence comes round). A frame repeated within a cycle, a sequence that belongs to no recent trigger, a
 frame of the wrong length, a status frame with the watchdog or fault bit set, and a bus error
-(a vanished adapter) raise ``BoardIOError``; ``link_errors`` counts each kind. The sample's
+(a vanished adapter) raise ``BoardIOError``; ``link_errors`` counts each kind. An open that
+fails (no adapter, no hello, the wrong board) leaves no bus behind: ``reset``'s reopen
+(``Board.reopen``) tries again within ``board.reopen_timeout_s`` and then leaves the board gone,
+where read and write raise ``BoardGone``. The sample's
 time is the host's clock when its trigger went out (protocol 1 carries no board time).
 """
 
@@ -84,8 +87,12 @@ class CanBoard(Board):
             raise BoardIOError(f"can: cannot open {self.interface} channel {self.channel!r}: {err}") from None
         self._t0 = time.monotonic()
         self._pending = None
-        self._send(self.ids.hello_request, b"")
-        hello = self._wait_hello()
+        try:
+            self._send(self.ids.hello_request, b"")
+            hello = self._wait_hello()
+        except BoardIOError:
+            self._close()  # never a bus left half open: the board is closed or open
+            raise
         expected = f"protocol {p.PROTOCOL_VERSION} with {self.channels} AD channels"
         if hello.version != p.PROTOCOL_VERSION or hello.channels != self.channels:
             self._close()
@@ -114,8 +121,11 @@ class CanBoard(Board):
     def _recv(self, timeout_s: float):
         import can
 
+        bus = self._bus
+        if bus is None:
+            raise BoardIOError(f"can: {self.interface} channel {self.channel!r} is not open")
         try:
-            return self._bus.recv(timeout_s)
+            return bus.recv(timeout_s)
         except (can.CanError, OSError, ValueError) as err:
             self.link_errors["bus"] += 1
             raise BoardIOError(f"can: {self.interface} channel {self.channel!r} is gone: {err}") from None
@@ -123,8 +133,11 @@ class CanBoard(Board):
     def _send(self, can_id: int, data: bytes) -> None:
         import can
 
+        bus = self._bus
+        if bus is None:
+            raise BoardIOError(f"can: {self.interface} channel {self.channel!r} is not open")
         try:
-            self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
                            timeout=0.0)
         except (can.CanError, OSError, ValueError) as err:
             self.link_errors["bus"] += 1

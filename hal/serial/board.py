@@ -14,6 +14,9 @@ Never an old sample twice: a read with nothing new by then raises ``BoardTimeout
 framing error, a sequence number that skips, repeats or goes back, a frame that makes no sense,
 the board's own watchdog flag and a vanished device raise ``BoardIOError`` with what happened;
 the loop latches ``board_io`` and nulls the valves. ``link_errors`` counts each kind.
+An open that fails (no device, no hello, the wrong board) leaves no port behind: ``reset``'s
+reopen (``Board.reopen``) tries again within ``board.reopen_timeout_s`` and then leaves the
+board gone, where read and write raise ``BoardGone``.
 
 AD codes to volts and volts to DA codes by the rig's converter ranges (``io``); calibration
 per channel is the channel map's.
@@ -95,12 +98,19 @@ class SerialBoard(Board):
         except (serial.SerialException, OSError) as err:
             raise BoardIOError(f"serial: cannot open {self.device}: {err}") from None
         self._reader = p.FrameReader()
-        self._port.reset_input_buffer()
-        self._send(p.frame(p.HELLO_REQUEST))
-        hello = self._wait_hello()
+        try:
+            self._port.reset_input_buffer()
+            self._send(p.frame(p.HELLO_REQUEST))
+            hello = self._wait_hello()
+        except BoardIOError:
+            self._close()  # never a port left half open: the board is closed or open
+            raise
+        except (serial.SerialException, OSError) as err:
+            self._close()
+            raise BoardIOError(f"serial: cannot open {self.device}: {err}") from None
         expected = f"protocol {p.PROTOCOL_VERSION} with {self.channels} AD channels"
         if hello.version != p.PROTOCOL_VERSION or hello.channels != self.channels:
-            self._port.close()
+            self._close()
             raise BoardIOError(f"serial: the board on {self.device} ({hello.identity!r}) speaks "
                                f"protocol {hello.version} with {hello.channels} AD channels; "
                                f"expected {expected} (io.ad_channels)")
@@ -120,7 +130,7 @@ class SerialBoard(Board):
                 if isinstance(msg, p.Hello):
                     return msg
             if time.monotonic() >= deadline:
-                self._port.close()
+                self._close()
                 raise BoardIOError(f"serial: no hello from {self.device} within "
                                    f"{HELLO_TIMEOUT_S:g} s (is a stewartd DAQ board there, at "
                                    f"{self.baud_rate} baud?)")
@@ -128,7 +138,10 @@ class SerialBoard(Board):
     def _receive(self, wait_s: float) -> list[bytes]:
         """The frames that arrive within ``wait_s`` (at least one select); CRC and framing
         errors counted and raised."""
-        fd = self._port.fileno()
+        port = self._port
+        if port is None:
+            raise BoardIOError(f"serial: {self.device} is not open")
+        fd = port.fileno()
         try:
             ready, _, _ = select.select([fd], [], [], max(0.0, wait_s))
             data = os.read(fd, 4096) if ready else b""
@@ -199,8 +212,11 @@ class SerialBoard(Board):
         self._outstanding = self._commanded = True
 
     def _send(self, data: bytes) -> None:
+        port = self._port
+        if port is None:
+            raise BoardIOError(f"serial: {self.device} is not open")
         try:
-            n = os.write(self._port.fileno(), data)
+            n = os.write(port.fileno(), data)
         except OSError as err:
             raise BoardIOError(f"serial: cannot write to {self.device}: {err}") from None
         if n != len(data):

@@ -580,6 +580,9 @@ class BoardSettings(_Section):
     """Which board the daemon drives (``--backend`` overrides it) and its link."""
 
     backend: str = Field(default="sil", min_length=1, max_length=64)
+    reopen_timeout_s: Annotated[float, Field(gt=0, le=60, **_F)] = Field(
+        default=2.0, description="reset after a board error: how long the reopen tries to bring "
+        "the link up again (open, hello, a first fresh sample); the loop waits that long at most")
     serial: SerialLink = SerialLink()
     can: CanLink = CanLink()
 

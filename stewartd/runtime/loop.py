@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hal.base import BoardIOError, BoardStateError, BoardTimeout
+from hal.base import BoardGone, BoardIOError, BoardStateError, BoardTimeout
 from stewartd.control.channels import ChannelMap
 from stewartd.control.estimator import VelocityEstimator
 from stewartd.control.trajectory import (
@@ -303,6 +303,9 @@ class ControlLoop:
         self._late = 0  # consecutive cycles without a new sample
         self._late_allowed = rig.io.late_samples_allowed
         self._sampled = False  # a first sample has come
+        #: after a reset that reopened the board: the missed streak its wait left (-1: the
+        #: next cycle takes it), not counted against the cycles after it; None: nothing excused
+        self._streak_excused: int | None = None
         self.t_s = 0.0
         self._zero = np.zeros(6)
         self._fk_guess = self.settled.copy()
@@ -510,15 +513,23 @@ class ControlLoop:
     def reset(self) -> None:
         if self.state not in (State.FAULT, State.ESTOP):
             raise CommandRefused(self.state, "reset clears FAULT or ESTOP")
+        sample = None
         if self.fault is not None and self.fault.code == "board_io":
-            # valves at null since the fault (its reaction stops): safe to reopen the board
+            # valves at null since the fault (its reaction stops), nothing under control: safe
+            # to reopen the board, and to wait here for the link to come up (open, hello, a
+            # first fresh sample) for up to board.reopen_timeout_s rather than the cycle's half
+            # period; a board that does not come back is left gone (read and write raise
+            # BoardGone, a BoardIOError: the cycles go on in the fault) and reset says so
             try:
-                self.board.reopen()
-                self.board.read()
+                sample = self.board.reopen()
             except (BoardIOError, BoardStateError) as err:
                 self.board_errors["last"] = f"reopen: {err}"
-                raise CommandRefused(self.state, f"the board still fails: {err}") from None
-        if self.fault is not None and self.fault.reaction >= Reaction.STOP and self._cause_present():
+                what = "" if isinstance(err, BoardGone) else "the board still fails: "
+                raise CommandRefused(self.state, f"{what}{err}") from None
+            # the wait is the reset's, not an overrun: the missed streak it leaves behind is
+            # not counted against the cycles after it (the supervisor's deadline_streak)
+            self._streak_excused = -1
+        if self.fault is not None and self.fault.reaction >= Reaction.STOP and self._cause_present(sample):
             raise CommandRefused(self.state, f"the cause is still there: {self.fault.message}")
         regulating = self.regulating_fault
         if regulating and self.busy:
@@ -772,9 +783,11 @@ class ControlLoop:
 
     # -- the cycle ---------------------------------------------------------------------------
 
-    def _cause_present(self) -> bool:
+    def _cause_present(self, sample=None) -> bool:
+        """An LVDT at a rail (the cause of a stop or estop fault) in ``sample`` (a reopen's
+        first), or in a sample read now."""
         try:
-            volts = self.board.read().volts
+            volts = (self.board.read() if sample is None else sample).volts
         except BoardIOError as err:
             raise CommandRefused(self.state, f"the board fails: {err}") from None
         return bool(self.supervisor.railed(volts).any())
@@ -906,6 +919,8 @@ class ControlLoop:
             self._y_sp = self.supervisor.limit_setpoint(y_d, self._y_sp)
         state = self.state
         moving = controlling and state is not _STANDBY
+        if self._streak_excused is not None:
+            missed_streak = self._excuse_streak(missed_streak)
         fault = self.supervisor.check_cycle(
             t_s, v, y, yd, pressures, self.pose_meas if fk_ok else None,
             fk_ok, fk.reason, self.pose_cmd if moving else None,
@@ -946,6 +961,18 @@ class ControlLoop:
             return CycleOutput(out, self.dump_open)
         self.cycles += 1
         return CycleOutput(out, self.dump_open)
+
+    def _excuse_streak(self, missed_streak: int) -> int:
+        """The missed streak less what a reset's wait for the board left behind (the first
+        checked cycle after the reset takes it): later missed cycles count on from there, and
+        once a cycle is on time again nothing is excused any more."""
+        excused = self._streak_excused
+        if excused < 0:
+            excused = self._streak_excused = missed_streak
+        if excused == 0 or missed_streak < excused:
+            self._streak_excused = None
+            return missed_streak
+        return missed_streak - excused
 
     def _latch_unless_worse_held(self, fault: Fault) -> None:
         """Latch ``fault`` unless the loop is in a fault at least as severe (or in ESTOP)."""

@@ -239,6 +239,32 @@ class TestBoardContract:
         board.close()  # closing twice is harmless
         assert board.state is BoardState.FINALIZED
 
+    @pytest.mark.parametrize("from_state", ["inactive", "active"])
+    def test_reopen_returns_a_fresh_sample_and_leaves_the_board_active(self, board_factory,
+                                                                       inactive_board, rig,
+                                                                       from_state):
+        """The loop's reset after a board error: the link up again, its first sample read
+        (within the reopen's own timeout), ACTIVE; the cycle's exchange goes on from there."""
+        if from_state == "active":
+            inactive_board.activate()
+        sample = inactive_board.reopen()
+        assert isinstance(sample, ADSample)
+        assert sample.volts.shape == (rig.channel_layout.count,) and np.all(np.isfinite(sample.volts))
+        assert inactive_board.state is BoardState.ACTIVE and inactive_board.gone is None
+        inactive_board.write(np.zeros(6))
+        board_factory.let_time_pass(inactive_board)
+        assert inactive_board.read().time_s > sample.time_s
+
+    def test_reopen_needs_an_open_board(self, board_factory, rig):
+        board = board_factory.make_board(rig)
+        with pytest.raises(BoardStateError):
+            board.reopen()
+        assert board.state is BoardState.UNCONFIGURED
+        board.close()
+        with pytest.raises(BoardStateError):
+            board.reopen()
+        assert board.state is BoardState.FINALIZED
+
     def test_board_is_a_context_manager_that_closes(self, board_factory, rig):
         board = board_factory.make_board(rig)
         with board as b:
