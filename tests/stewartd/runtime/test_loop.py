@@ -472,3 +472,39 @@ def test_a_length_setpoint_is_followed_as_the_pose_it_gives(motion_bed):
     with pytest.raises(CommandRejected, match="finite"):
         loop.setpoint_lengths([1.5, 1.5, float("nan"), 1.5, 1.5, 1.5])
     np.testing.assert_allclose(loop.pose_cmd, target, atol=1e-9)  # refused: nothing changed
+
+
+def test_the_missed_streak_a_resets_wait_for_the_board_leaves_is_not_a_deadline_streak(motion_bed):
+    """A reset after board_io waits for the reopened board (up to board.reopen_timeout_s, in
+    the daemon's slack): the periods it took come to the next cycle as a missed streak. That
+    streak is the reset's, not the machine's: it latches no deadline_streak; cycles late after
+    it count on from there, and once a cycle is on time a new streak counts whole."""
+    limit = motion_bed.supervisor.deadline_streak
+    loop, board = make_loop(motion_bed, initial_pose=np.zeros(6))
+    run(loop, board, 0.05)
+    assert loop.state is State.STANDBY, loop.fault
+    board.plant.schedule(PlantFault("board_read_error", at_s=loop.t_s + 0.01, duration_s=0.02))
+    run(loop, board, 0.05)
+    assert loop.fault.code == "board_io", loop.fault
+    loop.reset()
+    streak = 10 * limit  # a reset that held the loop for ten times the limit
+
+    def cycles(streaks):
+        for s in streaks:
+            loop.cycle(missed_streak=s)
+            board.advance(DT)
+
+    cycles([streak, streak + 1, streak + limit])  # the reset's, then late cycles within the limit
+    assert loop.fault is None and loop.state in (State.OFF, State.STANDBY), loop.fault
+    cycles([streak + limit + 1])  # late cycles past the limit after it: counted
+    assert loop.fault is not None and loop.fault.code == "deadline_streak", loop.fault
+    # the excuse ends with the first cycle on time: a later streak counts whole
+    loop2, board2 = make_loop(motion_bed, initial_pose=np.zeros(6))
+    run(loop2, board2, 0.05)
+    board2.plant.schedule(PlantFault("board_read_error", at_s=loop2.t_s + 0.01, duration_s=0.02))
+    run(loop2, board2, 0.05)
+    loop2.reset()
+    for s in (streak, 0, limit + 1):
+        loop2.cycle(missed_streak=s)
+        board2.advance(DT)
+    assert loop2.fault is not None and loop2.fault.code == "deadline_streak", loop2.fault
