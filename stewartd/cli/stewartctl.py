@@ -4,17 +4,63 @@ Offline: ``config check``, ``design``, ``sim``, ``export``. Against a running da
 (``--socket PATH``, default /run/stewartd/stewartd.sock): ``status``, ``engage``, ``park``,
 ``stop``, ``estop``, ``reset``, ``move``, ``run``, ``setpoint``, ``wait``, ``faults``,
 ``stats``, ``watch``, ``record``. Exit status 1 on any failure, with a message saying whether
-the daemon is not running, refused (and why), or the user lacks permission.
+the daemon is not running, refused (and why), or the user lacks permission; 2 for a usage error
+(argparse's: an unknown option, or a value out of its range, named with the range); 141 when
+standard output closes early (``stewartctl watch | head``: quietly, as a Unix tool killed by
+SIGPIPE). No failure an operator can cause prints a traceback: :func:`main` is the boundary.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
 from stewartd.errors import ConfigError
+
+#: the longest --timeout (s): a socket's timeout must fit the kernel's and Python's clocks
+MAX_TIMEOUT_S = 86400.0
+
+
+def real(what: str, *, above: float | None = None, lo: float | None = None,
+         hi: float | None = None):
+    """An argparse ``type``: a finite float, above ``above`` (exclusive) and within ``lo`` ..
+    ``hi`` (inclusive) where given; anything else is a usage error that names the option (argparse
+    adds it), the value and the range."""
+    bounds = [f"above {above:g}" if above is not None else None,
+              f"at least {lo:g}" if lo is not None else None,
+              f"at most {hi:g}" if hi is not None else None]
+    expected = f"{what}" + (" " + " and ".join(b for b in bounds if b) if any(bounds) else "")
+
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if (not math.isfinite(x) or (above is not None and not x > above)
+                or (lo is not None and x < lo) or (hi is not None and x > hi)):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return x
+    return parse
+
+
+def integer(lo: int, hi: int | None = None):
+    """An argparse ``type``: a whole number from ``lo`` to ``hi`` (inclusive; no upper bound
+    without it), refused naming the range (``1e20`` is not a whole number; 10**20 is out of
+    range rather than a value no frame can carry)."""
+    expected = f"a whole number from {lo} to {hi}" if hi is not None else f"a whole number, at least {lo}"
+
+    def parse(text: str) -> int:
+        try:
+            n = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if n < lo or (hi is not None and n > hi):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return n
+    return parse
 
 
 def _config_check(args: argparse.Namespace) -> int:
@@ -456,8 +502,14 @@ def _read_run_files(name: str) -> tuple[str, dict[str, bytes]]:
     from stewartd.studies.scenario import BUILT_IN, MAX_SCENARIO_BYTES
 
     path = Path(name)
-    if name in BUILT_IN or not path.exists():
+    if name in BUILT_IN:
         return name, {}
+    try:
+        path.stat()
+    except (FileNotFoundError, NotADirectoryError):
+        return name, {}  # not a file: the daemon says whether it is a scenario's name
+    except OSError as err:
+        raise ValueError(f"{name}: cannot read: {err.strerror or err}") from None
     if not path.is_file():
         raise ValueError(f"{name}: not a regular file")
     if path.stat().st_size > MAX_SCENARIO_BYTES:
@@ -679,14 +731,25 @@ def _record(args: argparse.Namespace) -> int:
         conn.close()
         print(f"stewartctl: record: cannot write {args.file}: {err}", file=sys.stderr)
         return 1
-    with conn, writer:
+    write_error = None
+    with conn:
         try:
             ok = _record_stream(conn, writer, header, args, rate)
         except KeyboardInterrupt:  # the frames that arrived are in the file
             print(f"\nstewartctl: record: interrupted; {args.file} keeps what arrived", file=sys.stderr)
             ok = False
+        except OSError as err:  # writing the file (a full disk): the stream's errors are caught
+            write_error = err
+    try:
+        writer.close()  # the last buffered frames: a full disk refuses them too
+    except OSError as err:
+        write_error = write_error or err
     if sys.stderr.isatty():
         sys.stderr.write("\n")
+    if write_error is not None:
+        print(f"stewartctl: record: cannot write {args.file}: {write_error.strerror or write_error}; "
+              "it keeps the samples written before", file=sys.stderr)
+        return 1
     print(f"record: {writer.cycles} samples ({writer.cycles / rate:.2f} s at {rate:g} Hz) in {args.file}")
     return 0 if ok else 1
 
@@ -780,7 +843,7 @@ def _last_row(header: dict, frame: dict) -> dict:
 
 def _watch(args: argparse.Namespace) -> int:
     """A live view of the daemon from its telemetry, refreshed about ten times a second."""
-    from stewartd.interfaces.client import DaemonDisconnected, DaemonTimeout
+    from stewartd.errors import StewartdError
 
     got = _subscribe(args, args.decimation, args.duration)
     if got is None:
@@ -812,7 +875,7 @@ def _watch(args: argparse.Namespace) -> int:
                 shown += 1
     except KeyboardInterrupt:
         return 0
-    except (DaemonDisconnected, DaemonTimeout, OSError, RuntimeError) as err:
+    except StewartdError as err:  # the client's errors only: standard output's are main's
         _report(args, "watch", err)
         return 1
     return 0
@@ -853,10 +916,48 @@ def _faults(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenario_name(text: str) -> str:
+    """``run``'s profile: a built-in name or a path; one too long to be either (the system
+    refuses it as a file name) is a usage error rather than an ``ENAMETOOLONG`` traceback."""
+    import errno
+
+    from stewartd.studies.scenario import BUILT_IN
+
+    if text in BUILT_IN:
+        return text
+    try:
+        os.stat(text)
+    except OSError as err:
+        if err.errno == errno.ENAMETOOLONG:
+            shown = text if len(text) <= 40 else text[:40] + "..."
+            raise argparse.ArgumentTypeError(
+                f"{shown!r} ({len(text)} characters) is neither a built-in scenario "
+                f"({', '.join(BUILT_IN)}) nor a file name this system takes: "
+                f"{err.strerror}") from None
+    except ValueError:  # a NUL byte
+        raise argparse.ArgumentTypeError(f"{text!r}: a file name holds no NUL byte") from None
+    return text
+
+
+TIMEOUT = real("a number of seconds", above=0.0, hi=MAX_TIMEOUT_S)
+DURATION = real("a number of seconds", above=0.0)
+SEED = integer(0, 2**32 - 1)
+
+
+def _decimation(text: str) -> int:
+    from stewartd.interfaces.messages import MAX_DECIMATION
+
+    return integer(1, MAX_DECIMATION)(text)
+
+
+DECIMATION = _decimation
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stewartctl", description=__doc__.splitlines()[0])
     parser.add_argument("--socket", default=DEFAULT_SOCKET, help=f"daemon socket (default {DEFAULT_SOCKET})")
-    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the daemon")
+    parser.add_argument("--timeout", type=TIMEOUT, default=5.0,
+                        help=f"seconds to wait for the daemon (above 0, at most {MAX_TIMEOUT_S:g})")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     status = sub.add_parser("status", help="state, pose, legs, pressures, faults, loop statistics")
     status.add_argument("--json", action="store_true")
@@ -867,35 +968,35 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(name, help=text).set_defaults(func=_simple(name))
     move = sub.add_parser("move", help="move to a pose (m and deg) over a duration")
     for axis in ("surge_m", "sway_m", "heave_m", "roll_deg", "pitch_deg", "yaw_deg"):
-        move.add_argument(axis, type=float)
-    move.add_argument("--duration", type=float, required=True, help="seconds")
+        move.add_argument(axis, type=real("a finite number"))
+    move.add_argument("--duration", type=DURATION, required=True, help="seconds")
     move.set_defaults(func=_move)
     run = sub.add_parser("run", help="run a profile: a built-in scenario name or a scenario TOML file")
-    run.add_argument("profile")
-    run.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    run.add_argument("profile", type=_scenario_name)
+    run.add_argument("--duration", type=DURATION, help="seconds (default: the scenario's)")
     run.set_defaults(func=_run)
     setpoint = sub.add_parser("setpoint", help="send one streamed host setpoint (m and deg); the host "
                               "is then watched and silence fades to neutral")
     for axis in ("surge_m", "sway_m", "heave_m", "roll_deg", "pitch_deg", "yaw_deg"):
-        setpoint.add_argument(axis, type=float)
+        setpoint.add_argument(axis, type=real("a finite number"))
     setpoint.set_defaults(func=_setpoint)
     wait = sub.add_parser("wait", help="wait until the state is one of STATES (comma-separated)")
     wait.add_argument("states", metavar="STATES", help="e.g. STANDBY or ENGAGED,STANDBY")
-    wait.add_argument("--timeout", dest="timeout_s", type=float, default=120.0, help="seconds (default 120)")
+    wait.add_argument("--timeout", dest="timeout_s", type=real("a number of seconds", lo=0.0), default=120.0, help="seconds (default 120)")
     wait.set_defaults(func=_wait)
     stats = sub.add_parser("stats", help="loop statistics (compute time, lateness, missed deadlines)")
     stats.add_argument("--reset", action="store_true", help="start the statistics again")
     stats.add_argument("--json", action="store_true")
     stats.set_defaults(func=_stats)
     watch = sub.add_parser("watch", help="live view of commands, measurements, valves and timing")
-    watch.add_argument("--decimation", type=int, default=100, help="every N-th cycle (default 100: 10 Hz at 1 kHz)")
-    watch.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
-    watch.add_argument("--count", type=int, help="stop after this many updates")
+    watch.add_argument("--decimation", type=DECIMATION, default=100, help="every N-th cycle (default 100: 10 Hz at 1 kHz)")
+    watch.add_argument("--duration", type=DURATION, help="seconds (default: until Ctrl-C)")
+    watch.add_argument("--count", type=integer(1), help="stop after this many updates")
     watch.set_defaults(func=_watch)
     record = sub.add_parser("record", help="record every cycle to a telemetry file")
     record.add_argument("file", metavar="FILE")
-    record.add_argument("--duration", type=float, required=True, help="seconds")
-    record.add_argument("--decimation", type=int, default=1, help="every N-th cycle (default 1: all)")
+    record.add_argument("--duration", type=DURATION, required=True, help="seconds")
+    record.add_argument("--decimation", type=DECIMATION, default=1, help="every N-th cycle (default 1: all)")
     record.set_defaults(func=_record)
     export = sub.add_parser("export", help="a telemetry recording to CSV and/or a PNG plot")
     export.add_argument("file", metavar="FILE")
@@ -933,8 +1034,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--controller", help="pd, robust-lyapunov, robust-geometric or hydraulic-aware "
                      "(default: controller.name of the config)")
     sim.add_argument("--scenario", required=True, help="built-in name or scenario TOML file")
-    sim.add_argument("--duration", type=float, help="seconds of profile (default: the scenario's)")
-    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--duration", type=DURATION, help="seconds of profile (default: the scenario's)")
+    sim.add_argument("--seed", type=SEED, default=0)
     sim.add_argument("--json", metavar="OUT", help="write the metrics as JSON")
     sim.add_argument("--plot", metavar="OUT.png", help="plot command against response")
     sim.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
@@ -950,7 +1051,7 @@ def build_parser() -> argparse.ArgumentParser:
     chz.add_argument("--axes", help="comma-separated DOFs (default: all six)")
     chz.add_argument("--quick", action="store_true",
                      help="fewer frequencies, one level, shorter tests: minutes, for CI")
-    chz.add_argument("--seed", type=int, default=0)
+    chz.add_argument("--seed", type=SEED, default=0)
     chz.add_argument("--report", required=True, metavar="DIR",
                      help="where report.md, report.json and the Bode plots go")
     chz.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
@@ -966,16 +1067,16 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--design", choices=("oat", "lhs", "corners"), default="oat",
                     help="oat: each parameter to each end alone (default); lhs: a Latin "
                     "hypercube of --samples points; corners: every combination of the ends")
-    sw.add_argument("--samples", type=int, default=20, help="points of the Latin hypercube")
+    sw.add_argument("--samples", type=integer(1, 100_000), default=20, help="points of the Latin hypercube")
     sw.add_argument("--axes", help="comma-separated uncertainty axes (default: all)")
-    sw.add_argument("--duration", type=float, help="seconds of profile (default: the scenario's)")
-    sw.add_argument("--seed", type=int, default=0, help="plant noise seed and the hypercube's")
-    sw.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+    sw.add_argument("--duration", type=DURATION, help="seconds of profile (default: the scenario's)")
+    sw.add_argument("--seed", type=SEED, default=0, help="plant noise seed and the hypercube's")
+    sw.add_argument("--jobs", type=integer(1, 1024), default=os.cpu_count() or 1,
                     help="local worker processes (default: one per CPU)")
     sw.add_argument("--scheduler", metavar="ADDRESS",
                     help="a Dask scheduler (tcp://HOST:PORT): run there instead of locally")
     sw.add_argument("--out", metavar="FILE.json", help="write every result and the stamp as JSON")
-    sw.add_argument("--rows", type=int, help="table rows to show (default: all)")
+    sw.add_argument("--rows", type=integer(0), help="table rows to show (default: all)")
     sw.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                     help="override a config value (repeatable)")
     sw.set_defaults(func=_sweep)
@@ -985,7 +1086,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--input", required=True, metavar="FILE.csv",
                     help="time_s and six pose, leg-length or cueing values a row")
     rp.add_argument("--controller", help="the law (default: controller.name of the config)")
-    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--seed", type=SEED, default=0)
     rp.add_argument("--json", metavar="OUT", help="write the report as JSON")
     rp.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
                     help="override a config value (repeatable)")
@@ -995,10 +1096,10 @@ def build_parser() -> argparse.ArgumentParser:
     ht.add_argument("--target", required=True, metavar="HOST:PORT", help="the daemon's [host] address")
     ht.add_argument("--mode", choices=("stewartd", "moog"), default="stewartd",
                     help="the protocol the daemon's [host] speaks (default stewartd's)")
-    ht.add_argument("--rate", type=float, default=60.0, help="the pose stream's rate (Hz)")
+    ht.add_argument("--rate", type=real("a rate in Hz", above=0.0, hi=10_000.0), default=60.0, help="the pose stream's rate (Hz)")
     ht.add_argument("--timeout-test", action="store_true",
                     help="also fall silent past the host timeout (the platform fades: a latched fault)")
-    ht.add_argument("--host-timeout", type=float, default=2.0, metavar="S",
+    ht.add_argument("--host-timeout", type=real("a number of seconds", above=0.0, hi=3600.0), default=2.0, metavar="S",
                     help="the daemon's supervisor.host_timeout_s (for the pause and silence checks)")
     ht.add_argument("--bind", default="127.0.0.1", help="the host's own address (allowlisted)")
     ht.add_argument("--json", metavar="OUT", help="write the checks as JSON")
@@ -1009,14 +1110,49 @@ def build_parser() -> argparse.ArgumentParser:
         if name not in ("config", "design", "sim", "export"):
             p.add_argument("--socket", default=argparse.SUPPRESS, help="daemon socket")
             if "--timeout" not in p._option_string_actions:  # wait has a --timeout of its own
-                p.add_argument("--timeout", type=float, default=argparse.SUPPRESS,
+                p.add_argument("--timeout", type=TIMEOUT, default=argparse.SUPPRESS,
                                help="seconds to wait for the daemon's answer")
     return parser
 
 
+#: the exit status when standard output closed early (128 + SIGPIPE, as a shell reports a tool
+#: that SIGPIPE ended: ``stewartctl watch | head``)
+EXIT_BROKEN_PIPE = 141
+
+
+def _stdout_to_devnull() -> None:
+    """Point standard output at /dev/null, so that the interpreter's last flush of what is
+    still buffered neither fails nor prints "Exception ignored"."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # no real stdout (a test's capture)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Parse, run the command and be the boundary of its failures: a reader of standard output
+    that went away ends the command quietly (``EXIT_BROKEN_PIPE``); standard output on a full
+    disk, or a file error no command foresaw, is one line naming the command (status 1);
+    Ctrl-C is status 130. A failure an operator cannot cause still shows its traceback."""
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        code = args.func(args)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        _stdout_to_devnull()
+        return EXIT_BROKEN_PIPE
+    except KeyboardInterrupt:
+        _stdout_to_devnull()
+        print(f"stewartctl: {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except OSError as err:  # ENOSPC on standard output, or an output file
+        _stdout_to_devnull()
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"stewartctl: {args.command}: {where}{err.strerror or err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

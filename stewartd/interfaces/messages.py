@@ -162,6 +162,10 @@ class Faults(Command):
     moves: ClassVar[bool] = False
 
 
+#: the largest telemetry decimation a subscription takes (every N-th cycle)
+MAX_DECIMATION = 1_000_000
+
+
 class Subscribe(Command):
     """Telemetry pushed to this connection: every ``decimation``-th loop cycle, for
     ``duration_s`` (absent: until the connection closes). The reply is the recording header
@@ -170,7 +174,7 @@ class Subscribe(Command):
     """
 
     moves: ClassVar[bool] = False
-    decimation: Annotated[int, Field(strict=True, ge=1, le=1_000_000)] = 1
+    decimation: Annotated[int, Field(strict=True, ge=1, le=MAX_DECIMATION)] = 1
     duration_s: PositiveSeconds | None = None
 
 
