@@ -517,7 +517,9 @@ class DaemonSettings(_Section):
     summary_interval_s: Positive = Field(default=60.0, description="period of the loop summary in the log")
     telemetry_block_cycles: Annotated[int, Field(ge=1, le=1000, strict=True)] = Field(
         default=50, description="cycles per telemetry message (and per recording frame)")
-    max_subscribers: Annotated[int, Field(ge=1, le=16, strict=True)] = 4
+    max_subscribers: Annotated[int, Field(ge=1, le=16, strict=True)] = Field(
+        default=4, description="telemetry subscriptions at once (a quarter, at least one, kept for "
+                               "users permitted to move: the others never hold them all)")
     max_clients: Annotated[int, Field(ge=2, le=256, strict=True)] = Field(
         default=16, description="connections served at once (a quarter, at most 4, kept for users "
                                 "permitted to move); over it a connection may only stop or estop")

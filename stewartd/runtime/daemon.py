@@ -219,6 +219,14 @@ class Subscription:
     decimation: int
     end_cycle: int | None  # the first cycle no longer sent (None: until the client leaves)
     endpoint: Endpoint | None = None  # the endpoint it came through
+    permitted: bool = False  # its client may move the platform (the reserved slots' test)
+
+
+def reserved_subscriptions(max_subscribers: int) -> int:
+    """Telemetry subscriptions kept for users permitted to move the platform: a quarter, at
+    least one (as the socket keeps a quarter of its connections), so that users without that
+    permission, however many connections they hold, cannot keep an operator's ``record`` out."""
+    return max(1, max_subscribers // 4)
 
 
 def open_server(rig, socket_path: str) -> CommandServer:
@@ -530,9 +538,21 @@ class Daemon:
         self.loop.plans_done.clear()
 
     def _subscribe(self, args, peer) -> dict:
-        if peer.client_id not in self.subscriptions and len(self.subscriptions) >= self.rig.daemon.max_subscribers:
-            raise CommandRefused("too_many_subscribers", f"{len(self.subscriptions)} telemetry "
-                                 f"subscriptions already (daemon.max_subscribers)")
+        endpoint = self._endpoints[peer.endpoint]
+        permitted = endpoint.is_permitted(peer)
+        if peer.client_id not in self.subscriptions:
+            limit = self.rig.daemon.max_subscribers
+            if len(self.subscriptions) >= limit:
+                raise CommandRefused("too_many_subscribers", f"{len(self.subscriptions)} telemetry "
+                                     f"subscriptions already (daemon.max_subscribers = {limit})")
+            reserved = reserved_subscriptions(limit)
+            others = sum(1 for sub in self.subscriptions.values() if not sub.permitted)
+            if not permitted and others >= limit - reserved:
+                raise CommandRefused(
+                    "too_many_subscribers",
+                    f"{others} telemetry subscriptions already held by users not permitted to move "
+                    f"the platform: {reserved} of daemon.max_subscribers = {limit} are kept for "
+                    f"permitted users (uid {peer.uid} is not one)")
         try:
             rows = stream_rows(self.tap.block_cycles, args.decimation)
         except TelemetryValueError as err:
@@ -541,8 +561,7 @@ class Daemon:
             self.tap.i = 0  # the first block holds only cycles from now on
         now = self.tap.blocks * self.tap.block_cycles + self.tap.i  # cycles the tap has stored
         end = None if args.duration_s is None else now + int(math.ceil(args.duration_s / self.period_s))
-        endpoint = self._endpoints[peer.endpoint]
-        self.subscriptions[peer.client_id] = Subscription(args.decimation, end, endpoint)
+        self.subscriptions[peer.client_id] = Subscription(args.decimation, end, endpoint, permitted)
         endpoint.mark_busy(peer.client_id, True)
         meta = {"rig": self.rig.rig.name, "rate_hz": self.rig.loop.rate_hz,
                 "decimation": args.decimation, "clock": self.clock,
