@@ -18,7 +18,8 @@ import math
 import os
 import sys
 
-from stewartd.errors import ConfigError
+from stewartd.errors import ConfigError, StewartdError
+from stewartd.files import open_regular
 
 #: the longest --timeout (s): a socket's timeout must fit the kernel's and Python's clocks
 MAX_TIMEOUT_S = 86400.0
@@ -177,7 +178,7 @@ def _sim(args: argparse.Namespace) -> int:
         return 1
     s = result.summary
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
+        with open_regular(args.json, "w", encoding="utf-8") as fh:
             json.dump(s, fh, indent=2, default=float)
     if args.plot:
         from stewartd.rig.workspace import AXES
@@ -307,7 +308,7 @@ def _sweep(args: argparse.Namespace) -> int:
            "summary": plan.summary_by_controller(results),
            "results": plan.worst_first(results)}
     if args.out:
-        with open(args.out, "w", encoding="utf-8") as fh:
+        with open_regular(args.out, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=2, default=float)
     print(plan.format_table(results, axes, limit=args.rows))
     for name, s in out["summary"].items():
@@ -333,7 +334,7 @@ def _replay(args: argparse.Namespace) -> int:
         print(f"stewartctl replay: {err}", file=sys.stderr)
         return 1
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
+        with open_regular(args.json, "w", encoding="utf-8") as fh:
             json.dump(report.as_dict(), fh, indent=2, default=float)
     print(format_report(report))
     return 0 if report.clean else 3
@@ -353,7 +354,7 @@ def _host_test(args: argparse.Namespace) -> int:
         report = run((addr, int(port)), stream_hz=args.rate, timeout_test=args.timeout_test,
                      host_timeout_s=args.host_timeout, bind=args.bind)
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
+        with open_regular(args.json, "w", encoding="utf-8") as fh:
             json.dump(report.as_dict(), fh, indent=2)
     print(report.format())
     return 0 if report.passed else 3
@@ -516,7 +517,8 @@ def _read_run_files(name: str) -> tuple[str, dict[str, bytes]]:
         raise ValueError(f"{name}: {path.stat().st_size} bytes, above the {MAX_SCENARIO_BYTES}-byte "
                          "limit of a scenario (a long profile goes in a CSV file)")
     try:
-        text = path.read_text(encoding="utf-8")
+        with open_regular(path, "rb") as fh:  # never a FIFO: it blocks
+            text = fh.read().decode("utf-8")
         data = tomllib.loads(text)
     except UnicodeDecodeError:
         raise ValueError(f"{name}: not UTF-8 text") from None
@@ -531,7 +533,8 @@ def _read_run_files(name: str) -> tuple[str, dict[str, bytes]]:
     if isinstance(csv, str):
         csv_path = Path(csv) if Path(csv).is_absolute() else path.parent / csv
         try:
-            files[csv] = csv_path.read_bytes()
+            with open_regular(csv_path, "rb") as fh:  # never a FIFO: it blocks
+                files[csv] = fh.read()
         except OSError as err:
             raise ValueError(f"{name}: profile.csv: cannot read {csv_path}: "
                              f"{err.strerror or err}") from None
@@ -729,7 +732,7 @@ def _record(args: argparse.Namespace) -> int:
         writer = StreamWriter(args.file, header)
     except (OSError, TelemetryError) as err:
         conn.close()
-        print(f"stewartctl: record: cannot write {args.file}: {err}", file=sys.stderr)
+        print(f"stewartctl: record: cannot write {args.file}: {err.strerror or err}", file=sys.stderr)
         return 1
     write_error = None
     with conn:
@@ -843,8 +846,6 @@ def _last_row(header: dict, frame: dict) -> dict:
 
 def _watch(args: argparse.Namespace) -> int:
     """A live view of the daemon from its telemetry, refreshed about ten times a second."""
-    from stewartd.errors import StewartdError
-
     got = _subscribe(args, args.decimation, args.duration)
     if got is None:
         return 1
@@ -888,14 +889,21 @@ def _export(args: argparse.Namespace) -> int:
     if not args.csv and not args.plot:
         print("stewartctl: export: say --csv OUT.csv and/or --plot OUT.png", file=sys.stderr)
         return 2
+    path = args.file  # the file in hand, for an error that does not name it (a full disk)
     try:
-        rec = read_recording(args.file)
+        rec = read_recording(path)
         if args.csv:
-            export_csv(rec, args.csv)
+            path = args.csv
+            export_csv(rec, path)
         if args.plot:
-            plot_recording(rec, args.plot)
-    except (OSError, TelemetryError) as err:
+            path = args.plot
+            plot_recording(rec, path)
+    except TelemetryError as err:
         print(f"stewartctl: export: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:  # a FIFO or a device (refused unopened), a full disk, no such file
+        text = str(err) if isinstance(err, StewartdError) else f"{path}: {err.strerror or err}"
+        print(f"stewartctl: export: {text}", file=sys.stderr)
         return 1
     print(f"export: {len(rec)} samples of {rec.meta.get('rig', '?')}"
           + (" (the file ends inside a frame: a cut recording)" if rec.truncated else "")
@@ -1151,7 +1159,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:  # ENOSPC on standard output, or an output file
         _stdout_to_devnull()
         where = f"{err.filename}: " if err.filename else ""
-        print(f"stewartctl: {args.command}: {where}{err.strerror or err}", file=sys.stderr)
+        text = str(err) if isinstance(err, StewartdError) else f"{where}{err.strerror or err}"
+        print(f"stewartctl: {args.command}: {text}", file=sys.stderr)
         return 1
 
 

@@ -45,6 +45,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from stewartd.errors import StewartdError
+from stewartd.files import open_regular
 from stewartd.rig.geometry import (
     rotation_derivative_entries,
     rotation_entries,
@@ -419,7 +420,8 @@ class CsvProfile(Profile):
         """
         path = Path(path)
         try:
-            text = path.read_text(encoding="utf-8-sig")
+            with open_regular(path, "r", encoding="utf-8-sig") as fh:  # a FIFO would block
+                text = fh.read()
         except (OSError, UnicodeDecodeError) as err:
             reason = getattr(err, "strerror", None) or str(err)
             raise TrajectoryFileError(path, 1, f"cannot read the file: {reason}") from None

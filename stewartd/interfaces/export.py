@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from stewartd.errors import require_matplotlib
+from stewartd.files import open_regular
 from stewartd.interfaces.recording import (
     TelemetryValueError,
     _as_recording,
@@ -28,7 +29,7 @@ def export_csv(recording_or_path, out_path) -> Path:
     n = len(rec)
     table = np.concatenate(columns, axis=1) if columns else np.empty((n, 0), dtype=str)
     out = Path(out_path)
-    with open(out, "w", encoding="utf-8", newline="") as fh:
+    with open_regular(out, "w", encoding="utf-8", newline="") as fh:  # never a FIFO: it blocks
         fh.write(",".join(header) + "\n")
         for row in table.tolist():
             fh.write(",".join(row) + "\n")
@@ -106,7 +107,8 @@ def plot_recording(recording_or_path, png_path, title: str | None = None) -> Pat
     fig.suptitle(title)
     fig.tight_layout()
     out = Path(png_path)
-    fig.savefig(out, format="png")
+    with open_regular(out, "wb") as fh:
+        fig.savefig(fh, format="png")
     return out
 
 

@@ -49,6 +49,7 @@ import msgpack
 import numpy as np
 
 from stewartd.errors import StewartdError
+from stewartd.files import open_regular
 from stewartd.interfaces.framing import MAX_PAYLOAD_BYTES, PREFIX, frame_bytes
 
 FORMAT = "stewartd-telemetry"
@@ -258,7 +259,7 @@ class Recorder:
             self._buffers[n] = buf
             self._fill[n] = fill
             self._rows[n] = buf[:, 0] if width == 1 else buf
-        self._fh = open(self.path, "wb")
+        self._fh = open_regular(self.path, "wb")
         self._closed = False
         try:
             self._fh.write(frame_bytes(payload))
@@ -454,7 +455,7 @@ def read_recording(path) -> Recording:
     prefix larger than any frame of this header could be.
     """
     p = Path(path)
-    with open(p, "rb") as fh:
+    with open_regular(p, "rb") as fh:
         prefix = fh.read(PREFIX.size)
         if len(prefix) < PREFIX.size:
             raise TelemetryFormatError(p, 0, f"file too short for a header ({len(prefix)} bytes)")
@@ -543,7 +544,7 @@ class StreamWriter:
         self.path = Path(path)
         self.cycles = 0
         self.frames = 0
-        self._fh = open(self.path, "wb")
+        self._fh = open_regular(self.path, "wb")
         self._fh.write(frame_bytes(msgpack.packb(dict(header), use_bin_type=True)))
         self._fh.flush()
 

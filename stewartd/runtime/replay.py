@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from stewartd.errors import StewartdError
+from stewartd.files import open_regular
 
 MODES: dict[str, tuple[str, ...]] = {
     "pose": ("surge_m", "sway_m", "heave_m", "roll_deg", "pitch_deg", "yaw_deg"),
@@ -51,7 +52,7 @@ def read_log(path: str | Path) -> HostLog:
     """The host log of a CSV file (module docstring); :class:`ReplayError` naming the line."""
     path = Path(path)
     try:
-        fh = path.open(newline="", encoding="utf-8")
+        fh = open_regular(path, "r", newline="", encoding="utf-8")  # a FIFO would block
     except OSError as err:
         raise ReplayError(f"{path}: cannot read: {err.strerror or err}") from None
     with fh:

@@ -40,6 +40,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from stewartd.errors import StewartdError
+from stewartd.files import open_regular
 from stewartd.rig.config import NonNegative, Positive, Real, validation_problems
 from stewartd.rig.workspace import AXES
 
@@ -279,7 +280,8 @@ def load_scenario(name_or_path: str) -> Scenario:
         raise ScenarioError(f"{name_or_path}: no such scenario file, and not a built-in "
                             f"scenario ({', '.join(BUILT_IN)})")
     try:
-        raw = path.read_bytes()
+        with open_regular(path, "rb") as fh:  # a FIFO would block
+            raw = fh.read()
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read: {err.strerror or err}") from None
     try:

@@ -23,8 +23,9 @@ MOTION_BED = "config/motion-bed.toml"
 def stewartctl(*args: str, sock: str = "/nonexistent/stewartd.sock", **kw) -> subprocess.CompletedProcess:
     if "stdout" not in kw:
         kw["capture_output"] = True
+    kw.setdefault("timeout", 120)
     return subprocess.run([sys.executable, "-m", "stewartd.cli.stewartctl", "--socket", sock, *args],
-                          cwd=REPO_ROOT, text=True, timeout=120, **kw)
+                          cwd=REPO_ROOT, text=True, **kw)
 
 
 def one_line_refusal(p: subprocess.CompletedProcess, *needles: str) -> str:
@@ -154,3 +155,57 @@ def test_a_recording_that_fills_the_disk(daemon, small_disk):
     last = one_line_refusal(p, f"cannot write {out}", "No space left on device")
     assert "keeps the samples written before" in last
     assert out.stat().st_size > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# a FIFO where a file was named: refused at once (an open() of one waits for its other end, for
+# ever when there is none); the subprocess's timeout only guards the unfixed code's hang
+
+
+def fifo(tmp_path, name="x.csv"):
+    path = tmp_path / name
+    os.mkfifo(path)
+    return path
+
+
+def test_a_fifo_as_the_runs_csv_profile_is_refused(tmp_path):
+    (tmp_path / "s.toml").write_text('duration_s = 5\n[profile]\ncsv = "poses.csv"\n')
+    path = fifo(tmp_path, "poses.csv")
+    p = stewartctl("run", str(tmp_path / "s.toml"), timeout=60)
+    assert p.returncode == 1, p.stderr
+    one_line_refusal(p, "profile.csv", str(path), "not a regular file (a FIFO)")
+
+
+def test_a_fifo_as_the_replays_csv_is_refused(tmp_path):
+    path = fifo(tmp_path)
+    p = stewartctl("replay", "--config", MOTION_BED, "--input", str(path), timeout=60)
+    assert p.returncode == 1, p.stderr
+    one_line_refusal(p, str(path), "not a regular file (a FIFO)")
+
+
+def test_a_fifo_as_a_recording_to_export_is_refused(tmp_path):
+    path = fifo(tmp_path, "r.rec")
+    p = stewartctl("export", str(path), "--csv", str(tmp_path / "out.csv"), timeout=60)
+    assert p.returncode == 1, p.stderr
+    one_line_refusal(p, str(path), "not a regular file (a FIFO)")
+
+
+@pytest.mark.realtime
+def test_a_fifo_as_the_exports_csv_or_the_recording_is_refused(daemon, tmp_path):
+    rec = tmp_path / "r.rec"
+    assert stewartctl("record", str(rec), "--duration", "0.1", sock=daemon).returncode == 0
+    for option in ("--csv", "--plot"):
+        path = fifo(tmp_path, f"out{option[2:]}")
+        p = stewartctl("export", str(rec), option, str(path), timeout=60)
+        assert p.returncode == 1, p.stderr
+        one_line_refusal(p, str(path), "not a regular file (a FIFO)")
+    path = fifo(tmp_path, "out.rec")
+    p = stewartctl("record", str(path), "--duration", "0.1", sock=daemon, timeout=60)
+    assert p.returncode == 1, p.stderr
+    one_line_refusal(p, f"cannot write {path}", "not a regular file (a FIFO)")
+    # a regular file is still written, and one there already is replaced
+    out = tmp_path / "out.csv"
+    out.write_text("old contents that are longer than nothing\n" * 1000)
+    p = stewartctl("export", str(rec), "--csv", str(out))
+    assert p.returncode == 0, p.stderr
+    assert out.read_text().startswith("t_s,") and "old contents" not in out.read_text()
