@@ -335,3 +335,64 @@ def test_moog_inhibit_holds_for_every_port():
         a.close()
         b.close()
         ep.close()
+
+
+def test_an_mcis_restarted_on_a_new_port_finds_the_mode_it_left():
+    """The base's session is the endpoint's: a host that selected DOF mode and streams, then
+    restarts on another port, is followed at once (new positions need DOF mode), without
+    selecting the mode again; who owns the stream is the dispatcher's rule."""
+    ep, rec = _endpoint(MoogEndpoint)
+    ep.status_source = lambda: HostView("STANDBY", (), (0.0,) * 6, (0.6,) * 6)
+    a, b = _host(), _host()
+    try:
+        a.sendto(moog.encode_command(moog.MoogCommand(int(moog.Word.DOF_MODE))), ep.address)
+        _poll(ep)
+        ep.status_source = lambda: HostView("ENGAGED", (), (0.0,) * 6, (0.6,) * 6)
+        pos = moog.encode_command(moog.MoogCommand(int(moog.Word.NEW_POSITION),
+                                                   heave=moog.MCIS_HEAVE_NEUTRAL_M))
+        a.sendto(pos, ep.address)
+        _poll(ep)
+        a.close()  # MCIS restarted: its new socket, another port
+        b.sendto(pos, ep.address)
+        _poll(ep)
+        setpoints = [c for c in rec.calls if c[0] == "setpoint"]
+        assert len(setpoints) == 2 and setpoints[0][2].address != setpoints[1][2].address
+        assert ep.counters.refused[hp.Reason.REFUSED] == 0  # no wrong_mode for the new port
+    finally:
+        b.close()
+        ep.close()
+
+
+def test_host_test_fails_status_is_answered_when_the_status_is_refused():
+    """host-test's first check passed on any reply; a refused status (a duplicate) is not an
+    answered one. A fake daemon refuses everything it gets."""
+    import threading
+
+    from stewartd.interfaces.host_test import run
+
+    srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    srv.bind(("127.0.0.1", 0))
+    srv.settimeout(0.2)
+    done = threading.Event()
+
+    def refuse_all():
+        while not done.is_set():
+            try:
+                data, addr = srv.recvfrom(512)
+            except OSError:
+                continue
+            p = hp.decode(data)
+            srv.sendto(hp.encode_reply(hp.Reply(1, 1, p.sequence, p.kind, hp.Status.REFUSED,
+                                                hp.Reason.DUPLICATE, p.timestamp_ns, "STANDBY")),
+                       addr)
+
+    t = threading.Thread(target=refuse_all, daemon=True)
+    t.start()
+    try:
+        report = run(srv.getsockname(), bind="127.0.0.1", engage_wait_s=0.1)
+    finally:
+        done.set()
+        t.join(5)
+        srv.close()
+    first = report.checks[0]
+    assert first.name == "status is answered" and not first.passed and "duplicate" in first.got
