@@ -168,7 +168,8 @@ class StewartdShapes:
         if shape == "reordered":
             return self.f(hp.Kind.POSE, seq - r.randrange(2, 1000), now, pose)
         if shape == "late":
-            return self.f(hp.Kind.POSE, seq, max(0, now - int(r.uniform(0.5, 1e4) * 1e9)), pose)
+            # spread over the clock's whole past: three in a row never agree (a rebase)
+            return self.f(hp.Kind.POSE, seq, now - int(r.uniform(0.5e9, max(1e9, 0.99 * now))), pose)
         if shape == "far_ahead":  # spread far apart: three in a row never agree (a rebase)
             return self.f(hp.Kind.POSE, seq, now + int(r.uniform(1.0, 1e7) * 1e9), pose)
         if shape == "reset":
