@@ -160,7 +160,8 @@ class UdpHostEndpoint(Endpoint):
         self.forget_after_ns = int(forget_after_s * 1e9)
         self.counters = hp.HostCounters()
         self._hosts: OrderedDict[tuple[str, int], _Host] = OrderedDict()
-        self._verdicts: OrderedDict[tuple[str, int], tuple[int, bool]] = OrderedDict()
+        #: the owner look-ups: address -> (when, permitted, the owner's uid or -1)
+        self._verdicts: OrderedDict[tuple[str, int], tuple[int, bool, int]] = OrderedDict()
         self._lookup_s = 0.0  # time spent in owner look-ups for the datagram being handled
         self._buf = bytearray(hp.MAX_DATAGRAM_BYTES + 1)  # one byte more: an oversized one shows
         self._handler: Handler | None = None
@@ -301,7 +302,7 @@ class UdpHostEndpoint(Endpoint):
             uids = udp_guard.socket_owners(addr[0], addr[1])
             self._lookup_s += time.perf_counter() - t
             ok = bool(uids) and all(self.permits_uid(u) for u in uids)
-            self._verdicts[addr] = (now_ns, ok)
+            self._verdicts[addr] = (now_ns, ok, uids[0] if len(set(uids)) == 1 else -1)
             self._verdicts.move_to_end(addr)
             while len(self._verdicts) > MAX_VERDICTS:
                 self._verdicts.popitem(last=False)
@@ -321,8 +322,9 @@ class UdpHostEndpoint(Endpoint):
         while len(self._hosts) >= self.max_hosts:
             self._hosts.popitem(last=False)  # the least recently heard from
             self.counters.evicted += 1
-        peer = Peer(new_client_id(), pid=0, uid=-1, gid=-1, endpoint=self.name, host=True,
-                    address=f"{addr[0]}:{addr[1]}")
+        verdict = self._verdicts.get(addr)  # the socket's owner, where it was looked up
+        peer = Peer(new_client_id(), pid=0, uid=verdict[2] if verdict else -1, gid=-1,
+                    endpoint=self.name, host=True, address=f"{addr[0]}:{addr[1]}")
         host = self._hosts[addr] = _Host(peer, addr, hp.SequenceTracker(),
                                          hp.LatenessMonitor(self.max_delay_s), now_ns, now_ns)
         return host

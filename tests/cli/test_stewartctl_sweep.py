@@ -124,7 +124,8 @@ def test_a_run_that_fails_in_its_worker_is_a_failed_case(motion_bed, short):
 @pytest.mark.parametrize("args, status, message", [
     (("--axes", "friction_scale,bob"), 1, "stewartctl sweep: unknown uncertainty axis 'bob'"),
     (("--controller", "fuzzy"), 2, "stewartctl sweep: --controller fuzzy: expected one of pd"),
-    (("--design", "lhs", "--samples", "0"), 1, "stewartctl sweep: a Latin hypercube needs at least one sample"),
+    # (a usage error since --samples has a range: argparse's exit status 2)
+    (("--design", "lhs", "--samples", "0"), 2, "stewartctl sweep: error: argument --samples: expected a whole number from 1"),
     (("--scheduler", "tcp://127.0.0.1:9"), 1, "stewartctl sweep: cannot reach the scheduler tcp://127.0.0.1:9"),
 ])
 def test_refusals_are_one_line_and_run_nothing(args, status, message, tmp_path):

@@ -290,6 +290,7 @@ def test_on_loopback_without_a_key_a_socket_of_an_unpermitted_user_is_dropped():
         s.sendto(hp.encode(hp.Kind.STOP, 1, time.monotonic_ns()), ep.address)
         _poll(ep)
         assert [c[0] for c in rec.calls] == ["stop"]
+        assert rec.calls[0][2].uid == 0  # the host's peer carries its socket's owner
     finally:
         s.close()
         ep.close()
