@@ -32,27 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from stewartd.interfaces.client import Connection, DaemonNotRunning, DaemonRefused  # noqa: E402
-from stewartd.runtime.shm import shm_dir  # noqa: E402
-
-
-def descendants(pid: int) -> set[int]:
-    """``pid`` and every process below it."""
-    parents: dict[int, int] = {}
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    parents[int(name)] = int(fh.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-    out, todo = {pid}, [pid]
-    while todo:
-        p = todo.pop()
-        for child, parent in parents.items():
-            if parent == p and child not in out:
-                out.add(child)
-                todo.append(child)
-    return out
+from stewartd.runtime.shm import descendants, shm_dir  # noqa: E402
 
 
 def files_of(pids: set[int]) -> list[tuple[str, int]]:

@@ -25,26 +25,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
-
-def _descendants(pid: int) -> set[int]:
-    """``pid`` and every process below it (the front-end, the planning process)."""
-    parents = {}
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    parents[int(name)] = int(fh.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-    out, todo = {pid}, [pid]
-    while todo:
-        p = todo.pop()
-        for child, parent in parents.items():
-            if parent == p and child not in out:
-                out.add(child)
-                todo.append(child)
-    return out
+from stewartd.runtime.shm import descendants  # noqa: E402
 
 
 def ctl(sock, *args, timeout=120):
@@ -101,7 +84,7 @@ def main(argv=None) -> int:
         if ctl(sock, "engage").returncode:
             raise RuntimeError("engage refused")
         wait_for(sock, lambda st: st["state"] == "ENGAGED" and not st["busy"], 120)
-        pids = _descendants(proc.pid)  # the planning process makes the plan files
+        pids = descendants(proc.pid)  # the planning process makes the plan files
         for k in range(args.rounds):
             if k:  # a stopped run holds where it was: back to neutral, where a profile starts
                 p = ctl(sock, "move", "0", "0", "0", "0", "0", "0", "--duration", "5")

@@ -131,6 +131,28 @@ def _pid_running(pid: int) -> bool:
     return True
 
 
+def descendants(pid: int) -> set[int]:
+    """``pid`` and every process below it (the daemon's front-end and planning process), from
+    ``/proc``: what tools and tests look at when they ask which files the daemon's processes
+    hold."""
+    parents: dict[int, int] = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as fh:
+                    parents[int(name)] = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, todo = {pid}, [pid]
+    while todo:
+        p = todo.pop()
+        for child, parent in parents.items():
+            if parent == p and child not in out:
+                out.add(child)
+                todo.append(child)
+    return out
+
+
 def _held_by_any_process(directory: str) -> set[str]:
     """Paths under ``directory`` that some process we can inspect has open or mapped."""
     held: set[str] = set()

@@ -18,31 +18,11 @@ import time
 import pytest
 
 from stewartd.interfaces.client import Connection
-from stewartd.runtime.shm import shm_dir
+from stewartd.runtime.shm import descendants, shm_dir
 from tests.stewartd.runtime.test_daemon_e2e import start, wait_for
 
 #: a daemon on the realtime clock: tools/test runs these after the rest, alone
 pytestmark = pytest.mark.realtime
-
-
-def descendants(pid: int) -> set[int]:
-    """``pid`` and every process below it (the front-end, the planning process)."""
-    parents: dict[int, int] = {}
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    parents[int(name)] = int(fh.read().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-    out, todo = {pid}, [pid]
-    while todo:
-        p = todo.pop()
-        for child, parent in parents.items():
-            if parent == p and child not in out:
-                out.add(child)
-                todo.append(child)
-    return out
 
 
 def plan_files(pids: set[int]) -> list[str]:
