@@ -37,7 +37,7 @@ class _Unsupervised(Supervisor):
     """For studies of unstable settings only (``supervised=False``): setpoints are still rate
     limited, but no fault is ever raised, so a limit cycle can be measured to the end."""
 
-    def check_cycle(self, *args, **kwargs):
+    def check_cycle(self, m):
         return None
 
 

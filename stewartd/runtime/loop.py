@@ -47,6 +47,7 @@ from stewartd.runtime.planner import InlinePlanner, PlanRefused
 from stewartd.runtime.supervisor import (
     FAULT_CODES,
     CommandRejected,
+    CycleMeasurement,
     Fault,
     Reaction,
     Supervisor,
@@ -242,7 +243,8 @@ class CycleOutput:
 
 
 class ControlLoop:
-    """The cycle and the states; ``cycle(t_s, lateness_s, missed_streak)`` once per period."""
+    """The cycle and the states; ``cycle(lateness_s, missed_streak)`` once per period (the
+    time is the board sample's)."""
 
     def __init__(self, rig: RigConfig, board, controller, estimator: VelocityEstimator | None = None,
                  supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
@@ -293,6 +295,13 @@ class ControlLoop:
         # buffer, rewritten in place each cycle: bound here and where a law is built (_take_plan)
         self._bind_pressures(controller)
         self._bind_pressures(transfer_controller)
+        #: what the supervisor checks each cycle: one record, its arrays the buffers above,
+        #: its scalars (and the board's volts, the setpoint) assigned by cycle()
+        self._measured = CycleMeasurement(
+            t_s=0.0, volts=np.zeros(rig.channel_layout.count), y_m=self.y_m, y_dot=self.y_dot,
+            pressures_pa=self.pressures_pa, pose_meas=self.pose_meas, fk_ok=False, fk_reason="",
+            pose_cmd=self.pose_cmd, saturated=False, missed_streak=0, moving=False,
+            watch_host=False, y_cmd=None)
         self._link_counts = np.zeros(len(LINK_ERROR_KINDS), dtype=np.uint32)
         self.volts = np.zeros(6)
         self.dump_open = False
@@ -920,13 +929,19 @@ class ControlLoop:
         moving = controlling and state is not _STANDBY
         if self._streak_excused is not None:
             missed_streak = self._excuse_streak(missed_streak)
-        fault = self.supervisor.check_cycle(
-            t_s, v, y, yd, pressures, self.pose_meas if fk_ok else None,
-            fk_ok, fk.reason, self.pose_cmd if moving else None,
-            self._active.saturated,
-            missed_streak, moving,
-            watch_host=self.streaming and state is _ENGAGED and not self.busy,
-            y_cmd=self._y_sp if controlling else None)
+        # the record's arrays are the loop's buffers, filled above: pose_meas is read only when
+        # FK converged, pose_cmd only when moving
+        m = self._measured
+        m.t_s = t_s
+        m.volts = v
+        m.fk_ok = fk_ok
+        m.fk_reason = fk.reason
+        m.saturated = self._active.saturated
+        m.missed_streak = missed_streak
+        m.moving = moving
+        m.watch_host = self.streaming and state is _ENGAGED and not self.busy
+        m.y_cmd = self._y_sp if controlling else None
+        fault = self.supervisor.check_cycle(m)
         if fault is not None:
             self._latch_unless_worse_held(fault)
             state = self.state

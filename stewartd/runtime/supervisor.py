@@ -8,8 +8,9 @@ can follow (:func:`check_move_duration`), and setpoints are rate-limited each cy
 (:meth:`Supervisor.limit_setpoint`), so even a jump that slipped through cannot reach the
 valves as a step.
 
-Measured side (:meth:`Supervisor.check_cycle`, once per cycle; in the healthy path one minimum
-or maximum per quantity on Python floats, no numpy temporaries, no fault objects): leg within a
+Measured side (:meth:`Supervisor.check_cycle`, once per cycle, on one :class:`CycleMeasurement`
+the loop fills in place; in the healthy path one minimum or maximum per quantity on Python
+floats, no numpy temporaries, no fault objects): leg within a
 margin of a cushion; pose angles beyond their limits (FK of the measured legs); leg speed;
 chamber and supply pressure limits; sensor plausibility (LVDT at an AD rail, a frozen channel,
 an impossible rate of change); FK failing to converge; controller saturated too long; a streak
@@ -168,6 +169,37 @@ def check_move_duration(rig: RigConfig, a, b, duration_s: float) -> None:
     raise CommandRejected(f"move refused: {shown} is too short for this move: {why}")
 
 
+@dataclass(slots=True, eq=False)
+class CycleMeasurement:
+    """What one cycle measured and commanded, for :meth:`Supervisor.check_cycle`.
+
+    The loop builds one record in its ``__init__`` and fills it in place each cycle, so a
+    cycle allocates nothing for it: ``y_m``, ``y_dot``, ``pressures_pa``, ``pose_meas`` and
+    ``pose_cmd`` are the loop's own buffers (bound once, rewritten in place by the loop);
+    ``volts`` (the board's sample) and ``y_cmd`` (this cycle's rate-limited setpoint) and the
+    scalars are assigned each cycle (a reference, not a copy). The supervisor only reads it,
+    never the loop.
+
+    ``pose_meas`` is read only when ``fk_ok`` (None: no pose), ``pose_cmd`` only when
+    ``moving`` (None: no command to compare with); ``y_cmd`` is None when the loop is not
+    controlling (no setpoint: the frozen-channel check does not run)."""
+
+    t_s: float  #: the sample's time (s)
+    volts: np.ndarray  #: the AD channels (V): the six LVDTs, then the pressure channels
+    y_m: np.ndarray  #: measured leg lengths (6,) (m)
+    y_dot: np.ndarray  #: estimated leg velocities (6,) (m/s)
+    pressures_pa: np.ndarray  #: A1, B1, ..., A6, B6, supply, return (14,) (Pa; NaN: not measured)
+    pose_meas: np.ndarray | None  #: FK of the measured legs (6,) (m, rad), read when fk_ok
+    fk_ok: bool  #: FK converged
+    fk_reason: str  #: why FK failed ("" when it converged)
+    pose_cmd: np.ndarray | None  #: the commanded pose (6,), read when moving
+    saturated: bool  #: the controller's output saturated this cycle
+    missed_streak: int  #: control cycles in a row that missed their deadline
+    moving: bool  #: the loop controls the platform (not OFF, STANDBY, ESTOP nor a stopped fault)
+    watch_host: bool  #: a host streams setpoints and is watched for a timeout
+    y_cmd: np.ndarray | None = None  #: this cycle's rate-limited setpoint (6,) (m), or None
+
+
 class Supervisor:
     """Per-cycle checks. Holds only the state the checks need (last lengths, timers)."""
 
@@ -233,12 +265,9 @@ class Supervisor:
         _minimum(d, step, out=d)
         return y_prev + d
 
-    def check_cycle(self, t_s: float, volts: np.ndarray, y_m: np.ndarray, y_dot: np.ndarray,
-                    pressures_pa: np.ndarray, pose_meas: np.ndarray | None, fk_ok: bool,
-                    fk_reason: str, pose_cmd: np.ndarray | None, saturated: bool,
-                    missed_streak: int, moving: bool, watch_host: bool,
-                    y_cmd: np.ndarray | None = None) -> Fault | None:
-        """All measured-side checks of one cycle. Returns the most severe fault, or None.
+    def check_cycle(self, m: CycleMeasurement) -> Fault | None:
+        """All measured-side checks of one cycle's record ``m``. Returns the most severe fault,
+        or None.
 
         Each check compares one aggregate (a minimum or a maximum) with its threshold and goes
         into the detail (which leg, the fault and its message, with numpy as before) only when
@@ -247,6 +276,8 @@ class Supervisor:
         less than numpy reductions (about 0.7 us each). Every aggregate decides exactly as the
         elementwise numpy test it stands for: rounding is monotone, so ``min(y) - lo`` is the
         least of ``y - lo``, and NaN is treated as numpy treats it (see the comments)."""
+        t_s, volts, y_m, y_dot = m.t_s, m.volts, m.y_m, m.y_dot
+        pose_meas, pose_cmd, y_cmd, moving = m.pose_meas, m.pose_cmd, m.y_cmd, m.moving
         lim = self.limits
         worst: Fault | None = None
         lv = volts[self._lvdt]
@@ -327,6 +358,7 @@ class Supervisor:
             i = int(np.argmax(speed))
             worst = _worse(worst, make_fault("leg_speed", t_s, leg=i + 1, speed=float(speed[i]),
                                              limit=lim.max_leg_speed_m_s))
+        pressures_pa = m.pressures_pa
         pl = _floats(pressures_pa)
         chamber_l = pl[:12] if self._chambers is None else [pl[i] for i in self._chambers]
         if chamber_l and max(chamber_l) > lim.chamber_max_pa and not _has_nan(chamber_l):
@@ -337,8 +369,8 @@ class Supervisor:
         if moving and pl[12] < lim.supply_min_pa:
             worst = _worse(worst, make_fault("supply_low", t_s, bar=float(pl[12] / 1e5),
                                              limit_bar=lim.supply_min_pa / 1e5))
-        if not fk_ok:
-            worst = _worse(worst, make_fault("fk_failed", t_s, reason=fk_reason or "no solution"))
+        if not m.fk_ok:
+            worst = _worse(worst, make_fault("fk_failed", t_s, reason=m.fk_reason or "no solution"))
         elif pose_meas is not None:
             pm = _floats(pose_meas)
             a, b, g = abs(pm[3]), abs(pm[4]), abs(pm[5])
@@ -361,12 +393,13 @@ class Supervisor:
                                                          error_deg=math.degrees(d_r),
                                                          limit_mm=lim.divergence_m * 1e3,
                                                          limit_deg=math.degrees(lim.divergence_rad)))
-        self._saturated_s = self._saturated_s + self.dt_s if saturated else 0.0
+        self._saturated_s = self._saturated_s + self.dt_s if m.saturated else 0.0
         if self._saturated_s > lim.saturated_s:
             worst = _worse(worst, make_fault("saturated", t_s, seconds=self._saturated_s, limit_s=lim.saturated_s))
+        missed_streak = m.missed_streak
         if missed_streak > lim.deadline_streak:
             worst = _worse(worst, make_fault("deadline_streak", t_s, streak=missed_streak, limit=lim.deadline_streak))
-        if watch_host:
+        if m.watch_host:
             self._since_host_s += self.dt_s
             if self._since_host_s > lim.host_timeout_s:
                 worst = _worse(worst, make_fault("host_timeout", t_s, seconds=self._since_host_s))

@@ -10,7 +10,7 @@ import pytest
 from stewartd.rig.config import parse_rig
 from stewartd.rig.layout import PRESSURES
 from stewartd.runtime.sim import run_scenario
-from stewartd.runtime.supervisor import Supervisor
+from stewartd.runtime.supervisor import CycleMeasurement, Supervisor
 from stewartd.studies.scenario import load_scenario
 
 OTHER = ["aux_oil_temp", *(f"lvdt{i}" for i in range(1, 7)), *(f"a{i}" for i in range(1, 7)),
@@ -88,8 +88,10 @@ def test_the_chamber_check_watches_the_chambers_the_rig_measures(motion_bed, cha
     else:
         p[chamber] = other.supervisor.chamber_max_pa * 1.1
     y = np.full(6, other.legs.neutral_length_m)
-    f = sup.check_cycle(0.0, volts, y, np.zeros(6), p, np.zeros(6), True, "", None, False, 0,
-                        False, False)
+    f = sup.check_cycle(CycleMeasurement(
+        t_s=0.0, volts=volts, y_m=y, y_dot=np.zeros(6), pressures_pa=p, pose_meas=np.zeros(6),
+        fk_ok=True, fk_reason="", pose_cmd=None, saturated=False, missed_streak=0, moving=False,
+        watch_host=False))
     if faults is None:
         assert f is None
     else:

@@ -508,3 +508,27 @@ def test_the_missed_streak_a_resets_wait_for_the_board_leaves_is_not_a_deadline_
         loop2.cycle(missed_streak=s)
         board2.advance(DT)
     assert loop2.fault is not None and loop2.fault.code == "deadline_streak", loop2.fault
+
+
+def test_the_supervisor_reads_one_record_whose_arrays_are_the_loops_buffers(motion_bed):
+    """No allocation for the supervisor's input: every cycle hands it the same record, whose
+    arrays are the loop's own buffers (filled in place), in OFF, STANDBY and ENGAGING alike."""
+    loop, board = make_loop(motion_bed)
+    seen = []
+    check = loop.supervisor.check_cycle
+
+    def spy(m):
+        seen.append((m, m.y_m, m.y_dot, m.pressures_pa, m.pose_meas, m.pose_cmd, m.moving,
+                     m.y_cmd is None))
+        return check(m)
+
+    loop.supervisor.check_cycle = spy
+    run(loop, board, 0.05)
+    loop.engage()
+    run(loop, board, 0.1)
+    assert loop.state is State.ENGAGING and loop.fault is None
+    buffers = (loop.y_m, loop.y_dot, loop.pressures_pa, loop.pose_meas, loop.pose_cmd)
+    record = seen[0][0]
+    assert all(s[0] is record and all(a is b for a, b in zip(s[1:6], buffers)) for s in seen)
+    # not moving (OFF, STANDBY: no setpoint) at first, then moving under control
+    assert seen[0][6:] == (False, True) and seen[-1][6:] == (True, False)

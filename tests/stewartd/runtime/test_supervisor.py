@@ -20,6 +20,7 @@ from stewartd.control.trajectory import (
 from stewartd.rig.config import parse_rig
 from stewartd.runtime.supervisor import (
     CommandRejected,
+    CycleMeasurement,
     Reaction,
     Supervisor,
     check_move,
@@ -43,7 +44,7 @@ def healthy(rig):
 def check(sup, **changes):
     args = healthy(sup.rig)
     args.update(changes)
-    return sup.check_cycle(**args)
+    return sup.check_cycle(CycleMeasurement(**args))
 
 
 def test_healthy_cycle_has_no_fault(motion_bed):
@@ -64,7 +65,7 @@ def test_each_measured_check_fires(motion_bed, code, change, reaction):
     check(sup)
     args = healthy(motion_bed)
     change(args, motion_bed)
-    fault = sup.check_cycle(**args)
+    fault = sup.check_cycle(CycleMeasurement(**args))
     assert fault is not None and fault.code == code and fault.reaction == reaction
     assert fault.message and fault.values
     assert sup.history[-1] is fault
@@ -136,9 +137,9 @@ def test_most_severe_fault_wins_and_history_keeps_episodes(motion_bed):
     args = healthy(motion_bed)
     args["pose_meas"][2] = 0.04  # divergence: park
     args["pressures_pa"][12] = 10e5  # supply low: stop
-    assert sup.check_cycle(**args).reaction == Reaction.STOP
+    assert sup.check_cycle(CycleMeasurement(**args)).reaction == Reaction.STOP
     for _ in range(100):  # the same fault persisting is one episode in the history
-        sup.check_cycle(**healthy(motion_bed) | {"pressures_pa": args["pressures_pa"]})
+        sup.check_cycle(CycleMeasurement(**healthy(motion_bed) | {"pressures_pa": args["pressures_pa"]}))
     assert len(sup.history) <= 2
 
 
