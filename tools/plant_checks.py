@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The SIL plant's physics against the hand calculations of RIGS.md, as a table.
+"""The SIL plant's physics against the hand calculations of docs/rigs.md, as a table.
 
 Usage: python tools/plant_checks.py [--config FILE]
 

@@ -3,7 +3,7 @@ sensors and converters, board watchdog and fault injection.
 
 The state lives in a compiled kernel (:mod:`hal.sil.kernel`, where the numerical scheme is
 described); this class holds the parameters, converts between volts and physics at the I/O
-boundary, and schedules faults. Everything comes from the rig configuration (RIGS.md values in
+boundary, and schedules faults. Everything comes from the rig configuration (docs/rigs.md values in
 ``config/*.toml``); the plant-side overrides of the uncertainty set change only the plant, never
 the controller's nominal model.
 

@@ -1,4 +1,5 @@
-"""Controller design: the nominal model and the uncertainty bounds of PAPER-NOTES sections 5-7.
+"""Controller design: the nominal model and the uncertainty bounds of docs/paper-notes.md,
+sections 5-7.
 
 The bounds are **sampled**, not proved: over a set of poses (the whole reachable workspace, or
 the poses a given trajectory visits) and the corners of the uncertainty set Sigma (every

@@ -3,7 +3,7 @@
 A :class:`Profile` is a pose ``q(t) = [u, v, w, alpha, beta, gamma]`` relative to neutral (m, rad)
 on ``0 <= t <= duration_s``, with analytic rates and accelerations. :func:`sample` turns one into
 a :class:`LegTrajectory` at the loop rate, through inverse kinematics and the Jacobian
-(PAPER-NOTES sections 1 and 2):
+(docs/paper-notes.md sections 1 and 2):
 
 .. math::
 
@@ -260,7 +260,7 @@ class SineProfile(Profile):
 
     @classmethod
     def paper_angular(cls, duration_s: float = 30.0) -> SineProfile:
-        """ACCEPTANCE.md ``paper-angular``: roll, pitch and yaw each
+        """docs/acceptance.md ``paper-angular``: roll, pitch and yaw each
         ``sin(0.2 * 2 pi t) + 0.5 sin(0.6 * 2 pi t)`` deg, together."""
         amps = (math.radians(1.0), math.radians(0.5))
         spec = (amps, (0.2, 0.6), (0.0, 0.0))
@@ -268,7 +268,7 @@ class SineProfile(Profile):
 
     @classmethod
     def paper_translational(cls, duration_s: float = 30.0) -> SineProfile:
-        """ACCEPTANCE.md ``paper-translational``: surge, sway and heave each
+        """docs/acceptance.md ``paper-translational``: surge, sway and heave each
         ``0.02 (sin(0.2 * 2 pi t) + 0.5 sin(0.6 * 2 pi t))`` m, together."""
         spec = ((0.02, 0.01), (0.2, 0.6), (0.0, 0.0))
         return cls({"surge": spec, "sway": spec, "heave": spec}, duration_s)

@@ -18,7 +18,8 @@ be decoded, an envelope without an integer id, a connection over the client limi
 without an ``"id"`` key, so a client tells it from a reply by that alone.
 
 A pose is ``[surge_m, sway_m, heave_m, roll_deg, pitch_deg, yaw_deg]``: metres and degrees at
-the edge, as operators give them (STYLE.md, Naming); the daemon converts once.
+the edge, as operators give them (SI inside, degrees only at the edges); the daemon converts
+once.
 
 Error codes: ``bad_frame``, ``frame_too_large``, ``slow_client``, ``idle_timeout`` (the
 connection is then closed), ``bad_request`` (the envelope, or a request larger than its

@@ -81,7 +81,7 @@ def _raise_all(problems: list[str]) -> None:
 
 
 class ParametricGeometry(_Section):
-    """Joints on two circles, in three pairs a chord ``d`` apart (RIGS.md, Geometry)."""
+    """Joints on two circles, in three pairs a chord ``d`` apart (docs/rigs.md, Geometry)."""
 
     kind: Literal["parametric"]
     base_radius_m: Positive
@@ -107,8 +107,8 @@ class ParametricGeometry(_Section):
         """Base joints B (3, 6) in the base frame and platform joints P (3, 6) in the platform frame.
 
         Leg i joins base joint ``cb_k -/+ tb`` to platform joint ``cp_k -/+ tp`` as in the table
-        of RIGS.md: base pair k carries legs 2k+1, 2k+2; the platform pair *before* the base pair
-        (counter-clockwise) and the one after carry them, so that neighbouring legs cross.
+        of docs/rigs.md: base pair k carries legs 2k+1, 2k+2; the platform pair *before* the base
+        pair (counter-clockwise) and the one after carry them, so that neighbouring legs cross.
         """
         tb = math.asin(self.base_pair_spacing_m / 2 / self.base_radius_m)
         tp = math.asin(self.platform_pair_spacing_m / 2 / self.platform_radius_m)
@@ -356,7 +356,7 @@ class IO(_Section):
 
 class Sil(_Section):
     """The software-in-the-loop plant: what the simulation needs beyond the rig's own numbers
-    (sensor noise, numerics, the parts of the power pack that RIGS.md leaves open)."""
+    (sensor noise, numerics, the parts of the power pack that docs/rigs.md leaves open)."""
 
     max_substep_s: Annotated[float, Field(gt=0, le=1e-3, **_F)]
     lvdt_noise_m: NonNegative = Field(description="RMS noise of each LVDT, before the AD")
@@ -453,7 +453,7 @@ class HydraulicAware(_Section):
 
 
 class Controller(_Section):
-    """Controller selection and gains (PAPER-NOTES sections 6-8)."""
+    """Controller selection and gains (docs/paper-notes.md sections 6-8)."""
 
     name: Literal["pd", "robust-lyapunov", "robust-geometric", "hydraulic-aware"]
     kp_n_m: Positive = Field(description="position gain Kp (law 1, PD) and Kp1 (law 2)")
@@ -941,7 +941,7 @@ class RigConfig(_Section):
     @property
     def force_scale_n_per_v(self) -> float:
         """Leg force per valve volt: configured, or the force the supply pressure gives on the
-        piston area at the DA's full scale (PAPER-NOTES section 8)."""
+        piston area at the DA's full scale (docs/paper-notes.md section 8)."""
         if self.controller.force_scale_n_per_v is not None:
             return self.controller.force_scale_n_per_v
         full_scale_v = max(abs(v) for v in self.io.da_range_v)

@@ -1,4 +1,5 @@
-"""Rigid-body dynamics of the platform in workspace and linkspace (PAPER-NOTES sections 3 and 4).
+"""Rigid-body dynamics of the platform in workspace and linkspace (docs/paper-notes.md,
+sections 3 and 4).
 
 Workspace: ``M(q) q_ddot + C(q, q_dot) q_dot + G(q) = J(q)^T u``, legs' inertia neglected, u the
 leg forces (N, positive extends). The body has mass m, principal inertia ``Ic = diag(Ix, Iy, Iz)``
@@ -20,7 +21,7 @@ with ``A_dot = R (S(omega) S(c) Q + S(c) Q_dot)``. This is the Lagrangian of the
 projected through ``v_c = Jc q_dot`` and ``omega = Jw q_dot``:
 ``M = m Jc^T Jc + Jw^T Ic Jw`` and ``C = m Jc^T Jc_dot + Jw^T Ic Jw_dot - Jw^T S(Ic omega) Jw``,
 so ``M_dot - 2C`` is skew-symmetric by construction (each term pairs with its transpose). For
-``c = 0`` it is the PAPER-NOTES form ``C_rot = Q^T Ib Q_dot - Q^T S(Ib Q theta_dot) Q``.
+``c = 0`` it is the docs/paper-notes.md form ``C_rot = Q^T Ib Q_dot - Q^T S(Ib Q theta_dot) Q``.
 
 Linkspace (eq. 6-9 as corrected): ``M1 y_ddot + C1 y_dot + G1 = u`` with
 

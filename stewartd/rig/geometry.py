@@ -1,4 +1,5 @@
-"""Rotation matrices and their derivatives, and neutral-pose geometry (PAPER-NOTES section 1).
+"""Rotation matrices and their derivatives, and neutral-pose geometry (docs/paper-notes.md,
+section 1).
 
 Everything here is pure arithmetic on numbers or numpy arrays: no rig, no I/O. The rotation
 functions take the cosines and sines of the Euler angles, as Python floats (one pose) or numpy

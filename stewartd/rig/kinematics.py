@@ -1,4 +1,4 @@
-"""Inverse and forward kinematics and the Jacobian (PAPER-NOTES sections 1 and 2).
+"""Inverse and forward kinematics and the Jacobian (docs/paper-notes.md sections 1 and 2).
 
 Pose ``q = [u, v, w, alpha, beta, gamma]`` relative to neutral, in m and rad. With
 ``R = Rx Ry Rz`` and ``D = [u, v, w + z0]``:
@@ -422,7 +422,7 @@ def inverse(rig: RigConfig, pose) -> np.ndarray:
 
 
 def jacobian(rig: RigConfig, pose) -> np.ndarray:
-    """The analytic Jacobian J (6, 6) of PAPER-NOTES section 2 at ``pose``."""
+    """The analytic Jacobian J (6, 6) of docs/paper-notes.md section 2 at ``pose``."""
     return rig.solver.jacobian(_as_pose(pose))
 
 

@@ -4,7 +4,7 @@ A pose is accepted when every leg length lies inside the stroke less a margin
 (``[min_length_m + margin, max_length_m - margin]``), every axis lies inside its single-axis
 limit, and the Jacobian's condition number (2-norm; a singularity measure) stays below
 ``workspace.max_condition_number``. Single-axis limits alone are never enough: most
-combinations of several axes near their limits need more than the stroke (RIGS.md), so the leg
+combinations of several axes near their limits need more than the stroke (docs/rigs.md), so the leg
 check is the one that matters.
 """
 

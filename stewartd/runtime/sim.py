@@ -1,6 +1,6 @@
 """The SIL scenario runner: a controller against ``hal.sil`` in lockstep, through the same
 control loop the daemon runs (``stewartd.runtime.loop.ControlLoop``, supervisor included), measured the
-way ACCEPTANCE.md says.
+way docs/acceptance.md says.
 
 Each cycle (period ``1 / loop.rate_hz``) is the loop's: read the board (AD volts at t_k), leg
 lengths, velocity estimate, FK for monitoring, setpoint, supervisor, controller, write; then the

@@ -1,4 +1,4 @@
-"""Tracking and chattering metrics, as defined in ``design/ACCEPTANCE.md``.
+"""Tracking and chattering metrics, as defined in ``docs/acceptance.md``.
 
 This module *is* that definition in code: the benchmarks, the SIL scenario runner and the
 reports call these functions and nothing else computes the figures another way.

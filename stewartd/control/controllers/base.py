@@ -3,7 +3,7 @@
 ``update(y, y_dot, y_d, y_dot_d, y_ddot_d)`` takes the measured leg lengths, the estimated
 leg velocities and the desired leg trajectory (m, m/s, m/s^2); a controller fills only
 ``_force`` (leg forces in N, positive extends, the paper's u). The base class maps force to
-volts by the force scale (PAPER-NOTES section 8: the paper treats the valve voltage as
+volts by the force scale (docs/paper-notes.md section 8: the paper treats the valve voltage as
 proportional to force), refuses non-finite output (nulls the valves and counts it), clips to
 the DA range and counts the cycles spent saturated. Controllers know nothing of I/O, clocks or
 processes. A law that needs the measured chamber pressures says so (``uses_pressures``) and
@@ -142,7 +142,7 @@ class Controller(ABC):
 
 def boundary_layer(mu: np.ndarray, eps: float, rho: float) -> np.ndarray:
     """The paper's switching term: ``-(mu/|mu|) rho`` outside the layer ``|mu| <= eps``,
-    ``-(mu/eps) rho`` inside it (eq. 26, 42 as corrected in PAPER-NOTES)."""
+    ``-(mu/eps) rho`` inside it (eq. 26, 42 as corrected in docs/paper-notes.md)."""
     norm = math.sqrt(float(mu @ mu))
     if norm > eps:
         return -(rho / norm) * mu

@@ -1,6 +1,6 @@
-r"""The hydraulic-aware law: robust law 2 (PAPER-NOTES section 7) plus what the paper says is
-missing, the hydraulics (issue 12). Each added part is switched in ``[controller.hydraulic]``
-(:class:`stewartd.rig.config.HydraulicAware`) for ablation.
+r"""The hydraulic-aware law: robust law 2 (docs/paper-notes.md section 7) plus what the paper
+says is missing, the hydraulics (issue 12). Each added part is switched in
+``[controller.hydraulic]`` (:class:`stewartd.rig.config.HydraulicAware`) for ablation.
 
 The valve command is the sum of three terms, in volts (the base class maps the law's force
 through the force scale ``f_s`` to volts, so the law returns ``f_s`` times this sum):

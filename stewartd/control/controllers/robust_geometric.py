@@ -1,4 +1,4 @@
-"""Robust control law 2, geometry-dependent Lyapunov function (PAPER-NOTES section 7).
+"""Robust control law 2, geometry-dependent Lyapunov function (docs/paper-notes.md section 7).
 
 ``u = -Kp1 e - Kv1 e_dot + p1``, ``mu1 = (e_dot + S1 e) rho1``; ``p1 = -(mu1/|mu1|) rho1`` if
 ``|mu1| > eps1`` else ``-(mu1/eps1) rho1``. No inverse inertia at run time: the cheap one.

@@ -1,4 +1,4 @@
-"""Robust control law 1, quadratic Lyapunov function (PAPER-NOTES section 6, eq. 24-27).
+"""Robust control law 1, quadratic Lyapunov function (docs/paper-notes.md section 6, eq. 24-27).
 
 ``u = -K z + p`` with ``z = [e, e_dot]``, ``K = [Kp, Kv]``; ``mu = B_bar^T P z rho_bar``;
 ``p = -(mu / |mu|) rho_bar`` if ``|mu| > eps`` else ``-(mu / eps) rho_bar``. P solves

@@ -1,4 +1,4 @@
-"""The SIL plant against hand calculations from RIGS.md and against physics (flow balance,
+"""The SIL plant against hand calculations from docs/rigs.md and against physics (flow balance,
 static equilibrium, oil mass conservation). Every run is lockstep on the simulated clock."""
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ def test_creep_at_zero_volts_is_physics(motion_bed):
     # 20 %: the model neglects the platform's coupling and the orifices' linear region.
     np.testing.assert_allclose(measured, expected, rtol=0.2)
     heave_rate = (plant.truth.pose[2]) / 10.0
-    assert 0.1e-3 < heave_rate < 0.3e-3  # RIGS.md/issue: about 0.2 mm/s
+    assert 0.1e-3 < heave_rate < 0.3e-3  # docs/rigs.md/issue: about 0.2 mm/s
 
 
 # -- one leg ----------------------------------------------------------------------------------
@@ -143,13 +143,13 @@ def oscillation_frequency_hz(signal, dt, periods=4):
 def test_one_leg_hydraulic_natural_frequency(rig):
     h = rig.hydraulics
     stroke = rig.legs.stroke_m
-    x = 0.57 * stroke  # where RIGS.md puts the lowest frequency
+    x = 0.57 * stroke  # where docs/rigs.md puts the lowest frequency
     m = rig.payload.mass_kg / 6
     va = h.dead_volume_m3 + h.piston_area_m2 * x
     vb = h.dead_volume_m3 + h.annulus_area_m2 * (stroke - x)
     omega = math.sqrt(h.bulk_modulus_pa / m * (h.piston_area_m2**2 / va + h.annulus_area_m2**2 / vb))
     expected_hz = omega / (2 * math.pi)
-    # RIGS.md: about 38 Hz on the motion bed, about 100 Hz on the prototype
+    # docs/rigs.md: about 38 Hz on the motion bed, about 100 Hz on the prototype
     assert expected_hz == pytest.approx({"motion-bed": 38, "prototype": 100}[rig.rig.name], rel=0.05)
     stand = LegTestStand(rig, mass_kg=m, load_n=m * 9.80665, position_m=x)
     fine = 1e-4
@@ -181,7 +181,7 @@ def test_platform_heave_mode_follows_from_the_leg_stiffness(motion_bed):
     nz = motion_bed.neutral_height_m / motion_bed.legs.neutral_length_m
     m = motion_bed.payload.mass_kg + 6 * h.rod_piston_mass_kg * nz**2
     expected_hz = math.sqrt(6 * k * nz**2 / m) / (2 * math.pi)
-    assert 15 < expected_hz < 35  # RIGS.md: the motion bed's coupled modes lie near 15-32 Hz
+    assert 15 < expected_hz < 35  # docs/rigs.md: the motion bed's coupled modes lie near 15-32 Hz
     plant = HydraulicPlant(motion_bed, seed=0)
     bias = plant.truth.valve_v.copy()
     plant.set_external_wrench([0, 0, -10e3, 0, 0, 0])  # 10 kN pushed down onto the platform

@@ -1,7 +1,7 @@
-"""Controllers (stewartd.control.controllers) against the control laws worked by hand (PAPER-NOTES
-sections 6-8): PD, the boundary-layer switching term, robust law 1 (quadratic Lyapunov) and
-robust law 2 (geometric), the force-to-volts mapping with clipping and the counters, and the
-registry.
+"""Controllers (stewartd.control.controllers) against the control laws worked by hand
+(docs/paper-notes.md sections 6-8): PD, the boundary-layer switching term, robust law 1
+(quadratic Lyapunov) and robust law 2 (geometric), the force-to-volts mapping with clipping and
+the counters, and the registry.
 
 The robust laws use a cheap design at the neutral pose only (one pose, few velocity samples):
 the tests check the law given a design, not the quality of the bounds (test_design.py does).
@@ -41,7 +41,8 @@ def design(motion_bed):
 
 
 def hand_boundary_layer(mu, eps, rho):
-    """PAPER-NOTES sections 6-7: -(mu/|mu|) rho outside the layer |mu| <= eps, -(mu/eps) rho in."""
+    """docs/paper-notes.md sections 6-7: -(mu/|mu|) rho outside the layer |mu| <= eps,
+    -(mu/eps) rho in."""
     n = math.sqrt(sum(float(m) ** 2 for m in mu))
     if n > eps:
         return -np.asarray(mu) / n * rho

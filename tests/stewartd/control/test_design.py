@@ -1,4 +1,5 @@
-"""Controller design (stewartd.control.design) against PAPER-NOTES sections 5-7 worked by hand.
+"""Controller design (stewartd.control.design) against docs/paper-notes.md sections 5-7, worked
+by hand.
 
 Most designs here are over the neutral pose only (``poses=np.zeros((1, 6))``): there the
 linkspace inertia has closed forms for simple uncertainty sets. One design samples the whole
@@ -44,7 +45,7 @@ def M1_at_neutral(rig, body=None):
 
 def hand_neutral_geometry(rig):
     """Neutral height z0 and leg length L from the parametric joints, by hand (leg 1: base joint
-    at cb0 - tb, platform joint at cp2 + tp, RIGS.md)."""
+    at cb0 - tb, platform joint at cp2 + tp, docs/rigs.md)."""
     g = rig.geometry
     tb = math.asin(g.base_pair_spacing_m / 2 / g.base_radius_m)
     tp = math.asin(g.platform_pair_spacing_m / 2 / g.platform_radius_m)

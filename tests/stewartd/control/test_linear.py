@@ -10,7 +10,7 @@ from stewartd.control.linear import leg_loop_poles
 
 
 def test_open_loop_mode_is_the_hydraulic_natural_frequency(motion_bed):
-    # Kp = Kv = 0: what is left oscillating is the oil-column mode of RIGS.md,
+    # Kp = Kv = 0: what is left oscillating is the oil-column mode of docs/rigs.md,
     # sqrt(beta/m (A_A^2/V_A + A_B^2/V_B)), here at mid-stroke with a sixth of the mass.
     h = motion_bed.hydraulics
     x = 0.5 * motion_bed.legs.stroke_m

@@ -220,7 +220,7 @@ def test_paper_angular_amplitudes_and_frequencies():
         assert p.frequencies_hz(axis) == (0.2, 0.6)
         assert p.amplitudes(axis) == pytest.approx((math.radians(1), math.radians(0.5)), rel=1e-15)
     assert p.frequencies_hz("heave") == ()
-    # ACCEPTANCE.md's fit over a whole number of periods (30 s = 6 periods of 0.2 Hz) recovers
+    # docs/acceptance.md's fit over a whole number of periods (30 s = 6 periods of 0.2 Hz) recovers
     # 1 deg at 0.2 Hz and 0.5 deg at 0.6 Hz, in phase with sin. The fit of exact sines on an
     # exact grid is exact to rounding; 1e-9 deg allows for the lstsq conditioning.
     tt = t[:-1]

@@ -66,7 +66,7 @@ def test_workspace_M_dot_minus_2C_is_skew(motion_bed, fp, fr, u):
 @settings(max_examples=100, deadline=None, derandomize=True)
 @given(fp=unit6, fr=unit6)
 def test_C_qdot_equals_newton_euler_terms_for_centred_body(prototype, fp, fr):
-    # PAPER-NOTES section 3: C q_dot = [0, Q^T (Ib Q_dot theta_dot + omega x Ib omega)].
+    # docs/paper-notes.md section 3: C q_dot = [0, Q^T (Ib Q_dot theta_dot + omega x Ib omega)].
     q, qd = pose_from(prototype, fp), rate_from(fr)
     b, g = q[4], q[5]
     bd, gd = qd[4], qd[5]
@@ -152,7 +152,7 @@ def test_offset_com_parallel_axis_at_neutral(motion_bed):
 
 def test_static_equilibrium_about_4kN_per_leg(motion_bed):
     # Hand calculation: by symmetry u_i = m g / (6 n_z) with n_z = z0 / L0:
-    # 2000 * 9.80665 * 1.5 / (6 * 1.23038) = 3985 N, "about 4.0 kN" in RIGS.md.
+    # 2000 * 9.80665 * 1.5 / (6 * 1.23038) = 3985 N, "about 4.0 kN" in docs/rigs.md.
     z0 = motion_bed.neutral_height_m
     hand = 2000 * 9.80665 * 1.5 / (6 * z0)
     J = kin.jacobian(motion_bed, np.zeros(6))

@@ -20,7 +20,7 @@ FD_ATOL = 1e-8
 
 
 def hand_neutral_height(R_b, R_p, d_b, d_p, L0):
-    """z0 for leg 1 from RIGS.md's table, worked by hand: base joint at -tb, platform joint at
+    """z0 for leg 1 from docs/rigs.md's table, worked by hand: base joint at -tb, platform joint at
     -60 deg + tp; z0 = sqrt(L0^2 - horizontal^2)."""
     tb = math.asin(d_b / 2 / R_b)
     tp = math.asin(d_p / 2 / R_p)
@@ -31,7 +31,7 @@ def hand_neutral_height(R_b, R_p, d_b, d_p, L0):
 
 
 def test_neutral_height_matches_hand_calculation(motion_bed, prototype):
-    # RIGS.md: about 1.2304 m (motion bed) and 0.6524 m (prototype).
+    # docs/rigs.md: about 1.2304 m (motion bed) and 0.6524 m (prototype).
     assert motion_bed.neutral_height_m == pytest.approx(
         hand_neutral_height(1.2, 1.08, 0.32, 0.32, 1.5), abs=1e-12)
     assert prototype.neutral_height_m == pytest.approx(
@@ -46,7 +46,8 @@ def test_ik_at_neutral_gives_neutral_length(rig):
 
 
 def test_joint_layout_follows_rigs_table(motion_bed):
-    # Leg 1: base joint at -tb, platform joint at -60 + tp (RIGS.md); leg 4: 120 + tb, 180 - tp.
+    # Leg 1: base joint at -tb, platform joint at -60 + tp (docs/rigs.md);
+    # leg 4: 120 + tb, 180 - tp.
     base, plat = motion_bed.joints_m
     tb = math.degrees(math.asin(0.16 / 1.2))
     tp = math.degrees(math.asin(0.16 / 1.08))

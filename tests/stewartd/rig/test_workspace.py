@@ -97,7 +97,7 @@ def test_nan_pose_is_refused(motion_bed):
 
 
 def test_most_of_the_pose_box_needs_more_than_the_stroke(motion_bed):
-    # RIGS.md: about 80 % of random poses inside the 6-D box need more than the stroke.
+    # docs/rigs.md: about 80 % of random poses inside the 6-D box need more than the stroke.
     limits = motion_bed.pose_limits.as_array()
     poses = np.random.default_rng(0).uniform(-limits, limits, size=(20000, 6))
     outside = 1 - check_poses(motion_bed, poses, margin_m=0.0).ok.mean()

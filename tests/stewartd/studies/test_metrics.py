@@ -1,4 +1,4 @@
-"""Tracking and chattering metrics (design/ACCEPTANCE.md in code)."""
+"""Tracking and chattering metrics (docs/acceptance.md in code)."""
 
 from __future__ import annotations
 
