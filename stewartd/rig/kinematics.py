@@ -46,7 +46,7 @@ _INF = math.inf
 _dot = np.dot  # for the small products of the hot path: less overhead than matmul
 #: a chord step must cut the residual |r| at least this much (squared here), or J0^-1 retires
 #: (a weaker cut means J has moved on: a Newton step, which refreshes J0^-1, is cheaper than
-#: several chord steps; measured on a quantised paper-angular-like path, README)
+#: several chord steps, as measured on a quantised paper-angular-like path)
 _CHORD_CONTRACTION_SQ = 0.001**2
 _ONES3 = np.ones(3)
 _ONES3.flags.writeable = False

@@ -155,7 +155,8 @@ def pose_accepted(rig: RigConfig, pose: np.ndarray) -> np.ndarray | None:
     the stroke less ``workspace.leg_margin_m``, axes within their limits, the Jacobian's
     condition number at most ``workspace.max_condition_number``), else None; then
     ``check_pose`` says why. The same tests on the single-pose solver (one IK with J, one 6x6
-    SVD: some 40 us where the batched path takes 300-500 us here); tested to agree with it."""
+    SVD: an order of magnitude cheaper than the batched path, docs/benchmarks.md); tested to
+    agree with it."""
     if not (pose.shape == (6,) and np.isfinite(pose).all()):
         return None
     limits = rig.pose_limits.as_array()

@@ -1,10 +1,9 @@
 """The front-end process: the Unix socket served beside the loop, not in its cycle.
 
-Serving the socket inside the cycle's slack costs the loop what a client chooses to send:
-measured under ``tools/fuzz_socket.py`` on this machine, an accept costs 160 us (p99 270), a
-``status`` built for the asker 244 us, an ``upload`` 266 us, a parse of a 40 KB ``run`` tens of
-microseconds hot and hundreds cold, against a slack of 450 us at the cycle's p99. So on a daemon
-process (both clocks) the socket lives in a child process, :func:`frontend_main`, which runs the
+Serving the socket inside the cycle's slack costs the loop what a client chooses to send: an
+accept, a ``status`` built for the asker or an ``upload`` each take a sizeable share of the
+cycle's slack (measured under ``tools/fuzz_socket.py``: docs/benchmarks.md, "Robustness of the
+command surface"). So on a daemon process (both clocks) the socket lives in a child process, :func:`frontend_main`, which runs the
 :class:`~stewartd.interfaces.unix_socket.CommandServer` with every bound it has (frames,
 parsing, connections per uid, idle and frame timeouts, the safety lane, permissions from
 ``SO_PEERCRED``) and:
@@ -12,9 +11,9 @@ parsing, connections per uid, idle and frame timeouts, the safety lane, permissi
 - answers ``status``, ``faults`` and ``stats`` from the loop's latest snapshot of each (at most
   ``SNAPSHOT_MAX_AGE_S`` old, and never older than the last command the loop answered); when
   it has none fresh it asks the loop once and answers everyone waiting with it (a snapshot
-  costs the loop 150-250 us with cold caches: at most one of each kind every 50 ms);
+  costs the loop a request's worth of work: at most one of each kind every 50 ms);
 - writes the loop's log events (``configure_logging(ship=FrontendLink.ship_log)``: rendering
-  and writing one costs the loop 200-350 us cold);
+  and writing one would cost the loop as much as a request);
 - keeps the clients' ``upload``\\s (:class:`~stewartd.runtime.uploads.UploadSpool`), handing the
   finished ones over with the ``run`` that names them;
 - hands the loop only validated, permitted commands, a bounded number at a time

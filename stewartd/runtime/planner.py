@@ -1,8 +1,8 @@
 """Planning a motion segment: sample a profile at the loop rate, check it, and (for a profile a
 robust law will follow) design the controller's bounds for it, off the control loop's thread.
 
-Sampling and checking cost tens to hundreds of milliseconds (a 20 s engage ~80 ms, the paper's
-32 s profile ~270 ms here): done inside a 1 kHz cycle that is a streak of missed deadlines, a
+Sampling and checking cost tens to hundreds of milliseconds (docs/benchmarks.md, "The daemon's
+planning and moves"): done inside a 1 kHz cycle that is a streak of missed deadlines, a
 fault by itself. So the daemon plans in a child process (:class:`ProcessPlanner`), started
 before the loop, at normal priority, on whatever core is free: the loop submits a request and
 polls for the answer in later cycles, holding where it is meanwhile. The result travels as one

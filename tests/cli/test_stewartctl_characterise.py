@@ -1,5 +1,5 @@
 """``stewartctl characterise``'s refusals: one line each, nothing run (the run itself is
-tests/stewartd/studies/test_characterisation.py's and the README's quick runs')."""
+tests/stewartd/studies/test_characterisation.py's and docs/benchmarks.md's quick runs')."""
 
 from __future__ import annotations
 

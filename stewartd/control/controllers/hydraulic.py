@@ -92,7 +92,7 @@ whose inputs are not finite leaves every filter state as it was (the base class 
   destabilise the leg for any ``k_p >= 0``. With the 13 ms spool, too large a gain does.
 - *Only simulated*: the coupled six-leg behaviour with the spool lag, the supply sag, the
   quantised sensors and the gains of the rig files (SIL runs, ``stewartctl sim`` and
-  ``stewartctl characterise``; the figures are in the README). The supervisor's authority is
+  ``stewartctl characterise``; the figures are in docs/benchmarks.md). The supervisor's authority is
   unchanged: it re-checks every cycle whatever this law commands.
 
 Cost: preallocated buffers, numpy ``out=`` operations on the six legs, no allocation a cycle but

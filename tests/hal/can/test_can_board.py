@@ -38,7 +38,7 @@ def rig500():
 @pytest.fixture(scope="module")
 def rig200():
     """The motion bed at 200 Hz, for python-can's slcan interface: it reads the adapter's
-    ASCII a byte at a time, 1.5 ms for a cycle's frames on this machine (README)."""
+    ASCII a byte at a time, 1.5 ms for a cycle's frames on this machine (docs/benchmarks.md)."""
     return load_rig(RIG_FILES["motion-bed"], ["loop.rate_hz=200"])
 
 

@@ -5,7 +5,7 @@ pseudo-terminal, the bus paced at 1 Mbit/s).
 
 The rig runs at 250 Hz: python-can's slcan interface reads the adapter's ASCII a byte at a
 time, 1.5 ms a cycle's frames on this machine, so 1 kHz (or the 500 Hz the bus itself carries
-for 20 channels) is beyond that adapter path; socketcan is what a rig PC uses (README)."""
+for 20 channels) is beyond that adapter path; socketcan is what a rig PC uses (docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -399,7 +399,7 @@ def short_runs(motion_bed):
     return pd, hyd
 
 
-#: PD's best quiet position gain on the motion bed (README "Controllers": quieter than 0.5 V rms
+#: PD's best quiet position gain on the motion bed (docs/benchmarks.md: quieter than 0.5 V rms
 #: above 5 Hz, no fault, on paper-angular at seeds 0-2)
 PD_BEST_KP = 4.0e6
 
