@@ -1,4 +1,4 @@
-"""Inverse and forward kinematics and the Jacobian (PAPER-NOTES sections 1 and 2).
+"""Inverse and forward kinematics and the Jacobian (docs/paper-notes.md sections 1 and 2).
 
 Pose ``q = [u, v, w, alpha, beta, gamma]`` relative to neutral, in m and rad. With
 ``R = Rx Ry Rz`` and ``D = [u, v, w + z0]``:
@@ -46,7 +46,7 @@ _INF = math.inf
 _dot = np.dot  # for the small products of the hot path: less overhead than matmul
 #: a chord step must cut the residual |r| at least this much (squared here), or J0^-1 retires
 #: (a weaker cut means J has moved on: a Newton step, which refreshes J0^-1, is cheaper than
-#: several chord steps; measured on a quantised paper-angular-like path, README)
+#: several chord steps, as measured on a quantised paper-angular-like path)
 _CHORD_CONTRACTION_SQ = 0.001**2
 _ONES3 = np.ones(3)
 _ONES3.flags.writeable = False
@@ -422,7 +422,7 @@ def inverse(rig: RigConfig, pose) -> np.ndarray:
 
 
 def jacobian(rig: RigConfig, pose) -> np.ndarray:
-    """The analytic Jacobian J (6, 6) of PAPER-NOTES section 2 at ``pose``."""
+    """The analytic Jacobian J (6, 6) of docs/paper-notes.md section 2 at ``pose``."""
     return rig.solver.jacobian(_as_pose(pose))
 
 
