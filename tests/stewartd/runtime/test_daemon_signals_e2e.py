@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -70,6 +71,17 @@ class Daemon:
                 except (OSError, IndexError):
                     continue
         return out
+
+    def group_gone(self, timeout_s: float = 20.0) -> set[int]:
+        """The group's live processes once they have all gone, or at the timeout: the
+        front-end and the planning process end when their link closes, a moment after the
+        daemon (a generous wait for a loaded machine; nothing is timed)."""
+        end = time.monotonic() + timeout_s
+        left = self.group()
+        while left and time.monotonic() < end:
+            time.sleep(0.05)
+            left = self.group()
+        return left
 
     def engage(self) -> None:
         wait_for(self.sock, lambda st: st["state"] == "STANDBY", 60)
@@ -135,4 +147,4 @@ def test_int_term_quit_park_the_engaged_daemon_then_it_exits_0(engaged, sig):
     assert d.wait_event(lambda e: e.get("event") == "stopped_at_rest")["state"] == "STANDBY"
     assert d.wait_event(lambda e: e.get("event") == "loop_stopped")["state"] == "STANDBY"
     assert names.index("stopping") < names.index("park_on_stop") < names.index("stopped_at_rest")
-    assert d.group() == set()  # the front-end went with it
+    assert d.group_gone() == set()  # the front-end went with it
