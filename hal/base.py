@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from stewartd.errors import StewartdError
+from stewartd.errors import LINK_ERROR_KINDS, StewartdError  # noqa: F401 - the kinds a board counts
 
 if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig

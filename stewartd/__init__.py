@@ -11,8 +11,12 @@ One subpackage per layer, each importing only the layers below it:
 - ``runtime``: the loop on a clock with its supervisor, planner, daemon and the one assembly;
 - ``cli``: ``stewartctl`` and ``stewartd``.
 
-``stewartd.errors`` (typed errors) may be imported from anywhere; ``hal`` sits beside the
-package, above ``rig`` (a board knows its rig file) and below ``runtime``.
+The ground, importable from anywhere: ``stewartd.errors`` (typed errors, the link error kinds),
+``stewartd.files`` (``open_regular``) and ``stewartd.schema`` (the rig file's field types and
+the sections more than one layer reads: the Moog envelope). ``hal`` sits beside the package,
+above ``rig`` (a board knows its rig file): ``studies`` (a scenario's plant, when asked for),
+``runtime`` and ``cli`` import it, ``control`` and ``interfaces`` never. ``tests/test_layers.py``
+walks the imports: no circle, no import a layer's rule does not allow.
 """
 
 __version__ = "0.1.0"

@@ -8,6 +8,13 @@ Messages are written for a rig operator: what was wrong, where, and what the lim
 
 from __future__ import annotations
 
+#: the kinds of error a board's link counts (``Board.link_errors``: a serial link's crc, framing,
+#: sequence, timeouts, watchdog; a CAN link's framing, sequence, repeated, stale, timeouts,
+#: watchdog, bus), in telemetry's order (``link_errors``). Here, at the ground, because two
+#: layers that may not import each other name them: the HAL (``hal.base``) and the telemetry
+#: format (``stewartd.interfaces.recording``).
+LINK_ERROR_KINDS = ("crc", "framing", "sequence", "repeated", "stale", "timeouts", "watchdog", "bus")
+
 
 class StewartdError(Exception):
     """Base of every error that stewartd raises on purpose."""

@@ -35,7 +35,7 @@ sys.path.insert(0, str(REPO))
 from hal.base import BoardTimeout  # noqa: E402
 from hal.can.board import CanBoard  # noqa: E402
 from hal.links import can_budget  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 
 
 def main() -> int:

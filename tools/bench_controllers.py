@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 from stewartd.control.controllers import CONTROLLERS, controller_class  # noqa: E402
 from stewartd.control.estimator import VelocityEstimator  # noqa: E402
 from stewartd.control.trajectory import sample  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 from stewartd.runtime.sim import design_for, run_scenario  # noqa: E402
 from stewartd.studies.scenario import load_scenario  # noqa: E402
 

@@ -17,7 +17,7 @@ output says so.
 
 Pass 1 times the whole cycle over N cycles (p50, p99, max). Pass 2, on a freshly built loop,
 wraps the objects the cycle calls (``board.read``, ``channels`` (``read_into``), ``estimator.update``,
-``rig.solver.solve_forward``, ``supervisor.limit_setpoint``, ``supervisor.check_cycle``,
+``solver_of(rig).solve_forward``, ``supervisor.limit_setpoint``, ``supervisor.check_cycle``,
 ``controller.update``, ``board.write``) in timers and reports each stage; ``loop body`` is the
 rest of the cycle (the cycle's own code, plus the timers' overhead of about 0.1 us a stage).
 
@@ -40,7 +40,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stewartd.control.trajectory import sample  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.kinematics import solver_of  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 from stewartd.runtime.assembly import assemble  # noqa: E402
 from stewartd.runtime.loop import State  # noqa: E402
 from stewartd.studies.scenario import load_scenario  # noqa: E402
@@ -151,7 +152,7 @@ class _Stages:
                                  (loop.channels, "pressures_pa", "channels"),
                                  (loop.channels, "read_into", "channels"),
                                  (loop.estimator, "update", "estimator.update"),
-                                 (loop.rig.solver, "solve_forward", "solver.solve_forward"),
+                                 (solver_of(loop.rig), "solve_forward", "solver.solve_forward"),
                                  (loop.supervisor, "limit_setpoint", "supervisor.limit_setpoint"),
                                  (loop.supervisor, "check_cycle", "supervisor.check_cycle"),
                                  (loop.controller, "update", "controller.update"),
@@ -178,7 +179,7 @@ class _Stages:
 
     @staticmethod
     def detach(loop) -> None:
-        for obj in (loop.board, loop.channels, loop.estimator, loop.rig.solver, loop.supervisor,
+        for obj in (loop.board, loop.channels, loop.estimator, solver_of(loop.rig), loop.supervisor,
                     loop.controller):
             for attr in ("read", "write", "leg_lengths_m", "pressures_pa", "read_into", "update",
                          "solve_forward", "limit_setpoint", "check_cycle"):
@@ -230,7 +231,7 @@ def main() -> int:
               "cycles": n, "python": platform.python_version(), "numpy": np.__version__,
               "machine": platform.machine(), "cycle": _stats(total), "run": info,
               "budget_p99_us": BUDGET_P99_US, "design": design, "notes": notes,
-              "fk_compiled": bool(getattr(rig.solver, "compiled", False))}
+              "fk_compiled": bool(getattr(solver_of(rig), "compiled", False))}
 
     if not args.no_stages:
         _, loop2, profile2 = _prepare(args.config, args.controller, args.scenario, design,

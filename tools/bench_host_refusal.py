@@ -30,7 +30,7 @@ from stewartd.interfaces import host_protocol as hp  # noqa: E402
 from stewartd.interfaces.endpoint import Peer  # noqa: E402
 from stewartd.interfaces.messages import COMMANDS, CommandRefused, Setpoint  # noqa: E402
 from stewartd.interfaces.udp_host import UdpHostEndpoint  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 from stewartd.rig.workspace import pose_accepted, pose_refusal  # noqa: E402
 from stewartd.runtime.assembly import assemble  # noqa: E402
 from stewartd.runtime.daemon import Daemon  # noqa: E402

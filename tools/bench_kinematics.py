@@ -29,7 +29,8 @@ from stewartd.rig import (
     dynamics,
     kinematics,  # noqa: E402
 )
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.dynamics import nominal_body  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 from stewartd.rig.workspace import sample_reachable  # noqa: E402
 
 TARGETS_US = {"inverse": 10, "jacobian": 20, "forward_warm": 60, "linkspace": 50}
@@ -59,7 +60,7 @@ def main() -> int:
     moved = poses + rates * 1e-3
     lengths_moved = kinematics.inverse_many(rig, moved)
     lengths = kinematics.inverse_many(rig, poses)
-    body_offset = rig.nominal_body.scaled(1.2, 1.2, (0.05, -0.05, 0.1))
+    body_offset = nominal_body(rig).scaled(1.2, 1.2, (0.05, -0.05, 0.1))
 
     cases = {
         "inverse": (lambda q: kinematics.inverse(rig, q), [(q,) for q in poses]),

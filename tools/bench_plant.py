@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hal.sil import HydraulicPlant  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 
 
 def main() -> int:

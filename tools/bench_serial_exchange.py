@@ -32,7 +32,7 @@ from hal.base import BoardTimeout  # noqa: E402
 from hal.links import serial_budget  # noqa: E402
 from hal.serial.board import SerialBoard  # noqa: E402
 from hal.serial.emulator import BoardEmulator  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 
 
 def main() -> int:

@@ -33,7 +33,7 @@ DEFAULT = ("paper-angular", "paper-translational", "paper-angular-heavy", "proto
 
 
 def _one(job):
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
     from stewartd.runtime.sim import run_scenario
     from stewartd.studies.scenario import load_scenario
 

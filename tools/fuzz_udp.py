@@ -675,7 +675,7 @@ def run(args) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="fuzz_udp.", dir=args.workdir))
     rep: dict = {"protocol": args.protocol, "seed": args.seed, "datagrams_asked": args.datagrams,
                  "config": str(args.config), "keyed": key is not None, "port": port}
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
 
     d = None
     procs = []

@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 from hal.sil import HydraulicPlant  # noqa: E402
 from stewartd.control.design import nominal_M1  # noqa: E402
 from stewartd.control.linear import leg_loop_poles  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 
 
 def main() -> int:

@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 from hal.sil import HydraulicPlant  # noqa: E402
 from hal.sil.stand import LegTestStand  # noqa: E402
-from stewartd.rig.config import load_rig  # noqa: E402
+from stewartd.rig.loader import load_rig  # noqa: E402
 
 DT = 1e-3
 

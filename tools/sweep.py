@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def _one(job):
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
     from stewartd.runtime.sim import run_scenario
     from stewartd.studies.scenario import load_scenario
 

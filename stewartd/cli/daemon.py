@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="validate the configuration, print the rig summary and exit")
     args = parser.parse_args(argv)
 
-    from stewartd.rig.config import load_rig, permitted_ids, read_rig_text
+    from stewartd.rig.config import permitted_ids, read_rig_text
+    from stewartd.rig.loader import load_rig
 
     try:
         rig = load_rig(args.config)

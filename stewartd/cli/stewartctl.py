@@ -71,7 +71,8 @@ def _config_check(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from hal.links import budget_for
-    from stewartd.rig.config import load_rig, system_problems
+    from stewartd.rig.config import system_problems
+    from stewartd.rig.loader import load_rig
     from stewartd.rig.summary import format_summary, rig_summary
 
     try:
@@ -116,7 +117,7 @@ def _config_check(args: argparse.Namespace) -> int:
 
 
 def _load(file: str, overrides=None):
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
 
     try:
         return load_rig(file, overrides)

@@ -5,5 +5,6 @@ linearised one-leg loop), ``cueing`` (host specific forces and rates to poses: c
 washout), ``effects`` (sines and band-limited noise overlaid on the cueing's pose).
 
 Knows the rig model and linkspace quantities; never the HAL, a clock, a process or I/O. May
-import ``stewartd.rig`` and ``stewartd.errors``.
+import ``stewartd.rig`` and the ground (``stewartd.errors``, ``stewartd.files``,
+``stewartd.schema``); never ``hal`` or a layer above (``tests/test_layers.py``).
 """

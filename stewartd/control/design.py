@@ -44,7 +44,14 @@ import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
 from stewartd.rig.bounds import m1_bounds
-from stewartd.rig.dynamics import BodyParameters, gravity_many, linkspace, linkspace_inertia_many
+from stewartd.rig.dynamics import (
+    BodyParameters,
+    gravity_many,
+    linkspace,
+    linkspace_inertia_many,
+    nominal_body,
+)
+from stewartd.rig.kinematics import solver_of
 from stewartd.rig.workspace import sample_boundary, sample_reachable
 
 if TYPE_CHECKING:
@@ -143,7 +150,7 @@ def uncertainty_corners(rig: RigConfig) -> list[BodyParameters]:
 
 
 def nominal_M1(rig: RigConfig) -> np.ndarray:
-    return linkspace_inertia_many(rig, np.zeros((1, 6)), rig.nominal_body)[0]
+    return linkspace_inertia_many(rig, np.zeros((1, 6)), nominal_body(rig))[0]
 
 
 def _region_poses(rig, poses, samples, seed):
@@ -172,7 +179,7 @@ def compute_design(rig: RigConfig, poses=None, v_max: float | None = None,
     P_region, region = _region_poses(rig, poses, samples, seed)
     M1_bar = nominal_M1(rig)
     M1_bar_inv = np.linalg.inv(M1_bar)
-    J = rig.solver.jacobian_many(P_region)
+    J = solver_of(rig).jacobian_many(P_region)
     J_inv = np.linalg.inv(J)
     bodies = uncertainty_corners(rig)
     lam, g_max, g1_max = 0.0, 0.0, 0.0

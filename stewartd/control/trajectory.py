@@ -51,7 +51,7 @@ from stewartd.rig.geometry import (
     rotation_entries,
     rotation_hessian_entries,
 )
-from stewartd.rig.kinematics import inverse_many, jacobian_many
+from stewartd.rig.kinematics import inverse_many, jacobian_many, solver_of
 from stewartd.rig.workspace import _ANGULAR, AXES, check_poses
 
 if TYPE_CHECKING:
@@ -611,7 +611,7 @@ def jdot_qdot_many(rig: RigConfig, poses: np.ndarray, pose_rates: np.ndarray,
     derivatives of R), which is ``KinematicsSolver.jacobian_and_derivative``'s ``J_dot @ q_dot``
     for many poses at once.
     """
-    solver = rig.solver
+    solver = solver_of(rig)
     poses = np.asarray(poses, dtype=float)
     rates = np.asarray(pose_rates, dtype=float)
     out = np.empty((len(poses), 6))

@@ -3,6 +3,7 @@ parsing, the message models of the commands, the endpoints the daemon serves, th
 and the telemetry file format, its tap and its export.
 
 Knows nothing of the loop, the HAL or hydraulics: an endpoint hands validated commands to a
-handler and sends back what it returns. May import ``stewartd.errors`` (and ``numpy`` for
-telemetry).
+handler and sends back what it returns. May import the ground only (``stewartd.errors``,
+``stewartd.files``, ``stewartd.schema``: the Moog envelope's model), and ``numpy`` for
+telemetry; never ``rig``, ``hal``, ``control`` or ``studies`` (``tests/test_layers.py``).
 """

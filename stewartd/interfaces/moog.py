@@ -32,7 +32,7 @@ from enum import Enum, IntEnum, IntFlag
 
 from stewartd.errors import StewartdError
 from stewartd.interfaces.host_protocol import FAULT_ORDER, Reason
-from stewartd.rig.config import MCIS_HEAVE_NEUTRAL_M, MoogAxis, MoogEnvelope  # noqa: F401 - the API
+from stewartd.schema import MCIS_HEAVE_NEUTRAL_M, MoogAxis, MoogEnvelope  # noqa: F401 - the API
 
 COMMAND = struct.Struct(">I6fI")
 REPLY = struct.Struct(">III6fI")

@@ -25,7 +25,7 @@ from stewartd.interfaces import moog
 from stewartd.interfaces.endpoint import PollStats
 from stewartd.interfaces.messages import COMMANDS, CommandRefused, Setpoint
 from stewartd.interfaces.udp_host import _REFUSAL_REASONS, UdpHostEndpoint, _Host
-from stewartd.rig.config import MoogEnvelope
+from stewartd.schema import MoogEnvelope
 
 
 class MoogEndpoint(UdpHostEndpoint):

@@ -48,7 +48,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from stewartd.errors import StewartdError
+from stewartd.errors import LINK_ERROR_KINDS, StewartdError
 from stewartd.files import open_regular
 from stewartd.interfaces.framing import MAX_PAYLOAD_BYTES, PREFIX, frame_bytes
 
@@ -56,10 +56,6 @@ FORMAT = "stewartd-telemetry"
 VERSION = 2
 #: versions this reader reads (1 had no ``link_errors``: a file of it simply lacks the field)
 READABLE_VERSIONS = (1, 2)
-#: the board link's error counters in ``link_errors``, in this order (a board counts the kinds
-#: its protocol has: serial crc, framing, sequence, timeouts, watchdog; CAN framing, sequence,
-#: repeated, stale, timeouts, watchdog, bus; the others stay 0)
-LINK_ERROR_KINDS = ("crc", "framing", "sequence", "repeated", "stale", "timeouts", "watchdog", "bus")
 
 #: The per-cycle schema: field name -> (width, dtype). Order is the file's and the CSV's order.
 FIELDS: Mapping[str, tuple[int, str]] = MappingProxyType({

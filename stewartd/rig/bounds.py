@@ -33,7 +33,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stewartd.rig.dynamics import BodyParameters, linkspace_inertia_many
+from stewartd.rig.dynamics import BodyParameters, linkspace_inertia_many, nominal_body
+from stewartd.rig.kinematics import solver_of
 from stewartd.rig.workspace import check_poses, sample_boundary, sample_reachable
 
 if TYPE_CHECKING:
@@ -76,7 +77,7 @@ def _sharpen(rig: RigConfig, pose: np.ndarray, body: BodyParameters, top: bool
     """Local optimisation of the extreme eigenvalue from a sampled start (SLSQP)."""
     from scipy.optimize import minimize
 
-    solver = rig.solver
+    solver = solver_of(rig)
     lo_len, hi_len = rig.legs.min_length_m, rig.legs.max_length_m
     limits = rig.pose_limits.as_array()
     unc = rig.uncertainty
@@ -126,7 +127,7 @@ def m1_bounds(rig: RigConfig, samples: int | None = None, seed: int | None = Non
     seed = rig.workspace.bound_seed if seed is None else seed
     poses = np.concatenate([sample_reachable(rig, samples, seed),
                             sample_boundary(rig, samples, seed + 1)])
-    J_inv = np.linalg.inv(rig.solver.jacobian_many(poses))
+    J_inv = np.linalg.inv(solver_of(rig).jacobian_many(poses))
     best = {}
     for top, bodies in ((True, _corner_bodies(rig, True, 2)), (False, _corner_bodies(rig, False, 3))):
         per_body = []
@@ -150,7 +151,7 @@ def m1_bounds(rig: RigConfig, samples: int | None = None, seed: int | None = Non
             candidates += [_sharpen(rig, pose, body, top) for _, pose, body in candidates]
         pick = max if top else min
         best[top] = pick(candidates, key=lambda c: c[0])
-    ev0 = np.linalg.eigvalsh(linkspace_inertia_many(rig, np.zeros((1, 6)), rig.nominal_body)[0])
+    ev0 = np.linalg.eigvalsh(linkspace_inertia_many(rig, np.zeros((1, 6)), nominal_body(rig))[0])
     hi, lo = best[True], best[False]
     return InertiaBounds(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2], len(poses),
                          (float(ev0[0]), float(ev0[-1])))

@@ -8,7 +8,8 @@ convert them once (``PoseLimits.as_array()`` is in m and rad).
 Validation is strict: an unknown key, a missing key, a wrong type (a string for a number, a
 boolean for a number), a non-finite or non-positive physical quantity, a range whose ends are
 swapped, a neutral leg length outside the stroke, and joints that make the neutral pose singular
-are all rejected. :func:`load_rig` collects every problem and raises one :class:`ConfigError`
+are all rejected. :func:`stewartd.rig.loader.load_rig` (which also runs the checks that need
+the mathematics) collects every problem and raises one :class:`ConfigError`
 naming the file, the key path and the reason of each. A file that cannot be a rig file (larger
 than :data:`MAX_RIG_FILE_BYTES`, not UTF-8, not TOML, nested deeper than the parser follows) is
 one file-level problem saying where, never a traceback.
@@ -35,8 +36,6 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import (
     AfterValidator,
-    BaseModel,
-    ConfigDict,
     Field,
     ValidationError,
     field_validator,
@@ -44,29 +43,24 @@ from pydantic import (
 )
 
 from stewartd.errors import ConfigError
+from stewartd.rig.geometry import neutral_heights_m
 from stewartd.rig.layout import PRESSURES as PRESSURE_NAMES
 from stewartd.rig.layout import STANDARD as STANDARD_CHANNELS
-from stewartd.rig.layout import layout_problems
-
-# ---------------------------------------------------------------------------------------------
-# Shared field types: strict numbers (TOML integers are accepted where a float is expected,
-# booleans and strings are not), finite, with the sign a physical quantity needs.
-
-_F = dict(strict=True, allow_inf_nan=False)
-Positive = Annotated[float, Field(gt=0, **_F)]
-NonNegative = Annotated[float, Field(ge=0, **_F)]
-Real = Annotated[float, Field(**_F)]
-Fraction = Annotated[float, Field(ge=0, lt=1, **_F)]
-PositiveInt = Annotated[int, Field(gt=0, strict=True)]
-Vec3 = tuple[Real, Real, Real]
-Angle3 = tuple[Real, Real, Real]
-
-
-class _Section(BaseModel):
-    """Base of every config section: unknown keys are errors, sections are immutable (numbers are
-    strict through their field types)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
+from stewartd.rig.layout import ChannelLayout, layout_problems
+from stewartd.schema import (  # noqa: F401 - the field types, importable from here too
+    _F,
+    MCIS_HEAVE_NEUTRAL_M,
+    Angle3,
+    Fraction,
+    MoogAxis,
+    MoogEnvelope,
+    NonNegative,
+    Positive,
+    PositiveInt,
+    Real,
+    Vec3,
+    _Section,
+)
 
 
 def _raise_all(problems: list[str]) -> None:
@@ -601,60 +595,6 @@ def _ipv4(value: str) -> str:
 IPv4 = Annotated[str, Field(strict=True, min_length=7, max_length=15), AfterValidator(_ipv4)]
 
 
-class MoogAxis(_Section):
-    """One DOF of the base: its command limits ``low``..``high`` and its ``neutral`` value in
-    the base's frame and units (rad, m; z down), and how it maps onto stewartd's axis:
-    ``stewartd = scale * (base - neutral)`` in the base's axis direction, converted to
-    stewartd's frame, ``+ offset`` (stewartd's units and frame)."""
-
-    low: Real
-    high: Real
-    neutral: Real = 0.0
-    scale: Annotated[float, Field(gt=0, le=10, strict=True, allow_inf_nan=False)] = 1.0
-    offset: Real = 0.0
-
-    @model_validator(mode="after")
-    def _ordered(self) -> MoogAxis:
-        if not self.low < self.high:
-            raise ValueError(f"low {self.low:g} is not below high {self.high:g}")
-        if not self.low <= self.neutral <= self.high:
-            raise ValueError(f"neutral {self.neutral:g} is outside [{self.low:g}, {self.high:g}]")
-        return self
-
-
-#: the base's envelope as MCIS limits its commands (MOOG6DOF2000E.h), rad and m; heave with
-#: the base's neutral offset for its software Rev E11 (Rev E16 takes heave about 0)
-MCIS_HEAVE_NEUTRAL_M = -0.2286
-
-
-def _axis(low, high, neutral=0.0):
-    return MoogAxis(low=low, high=high, neutral=neutral)
-
-
-class MoogEnvelope(_Section):
-    """The base's envelope onto this rig's workspace. Defaults: the base's command limits as
-    MCIS clamps them and scale 1 (a rig the base's size); a smaller rig scales its axes down.
-    ``limits``: ``clamp`` (what the base's host does anyway, and the default) or ``refuse`` a
-    command beyond an axis's limits. Every pose still goes through the supervisor's checks."""
-
-    roll: MoogAxis = _axis(-0.50605, 0.50605)
-    pitch: MoogAxis = _axis(-0.57585, 0.57585)
-    heave: MoogAxis = _axis(-0.4572, 0.0, MCIS_HEAVE_NEUTRAL_M)
-    surge: MoogAxis = _axis(-0.381, 0.381)
-    yaw: MoogAxis = _axis(-0.50605, 0.50605)
-    lateral: MoogAxis = _axis(-0.381, 0.381)
-    limits: Literal["clamp", "refuse"] = "clamp"
-
-    @property
-    def axes(self) -> tuple[MoogAxis, ...]:
-        return (self.roll, self.pitch, self.heave, self.surge, self.yaw, self.lateral)
-
-    def neutral(self) -> tuple[float, ...]:
-        """The base's DOF at stewartd's neutral pose (offsets 0): what a host sends at rest."""
-        return tuple(a.neutral for a in self.axes)
-
-
-
 # The classical washout (stewartd.control.cueing): [host.cueing]
 
 STANDARD_GRAVITY_M_S2 = 9.80665
@@ -880,7 +820,7 @@ class HostInterface(_Section):
 
 
 class RigConfig(_Section):
-    """A validated rig configuration. Build it with :func:`load_rig` (or :func:`parse_rig`)."""
+    """A validated rig configuration. Build it with :func:`stewartd.rig.loader.load_rig` (or ``parse_rig``)."""
 
     rig: RigInfo
     geometry: Geometry
@@ -912,31 +852,26 @@ class RigConfig(_Section):
     @cached_property
     def neutral_height_m(self) -> float:
         """z0: height of the platform frame above the base frame at the neutral pose, the height
-        at which leg 1 has its neutral length (all six agree: checked by :func:`validate_rig`)."""
-        from stewartd.rig.geometry import neutral_heights_m
-
+        at which leg 1 has its neutral length (all six agree: checked by :func:`stewartd.rig.loader.validate_rig`)."""
         return float(neutral_heights_m(*self.joints_m, self.legs.neutral_length_m)[0])
 
     @cached_property
     def channel_layout(self):
         """The rig's :class:`stewartd.rig.layout.ChannelLayout` (which AD channel is which)."""
-        from stewartd.rig.layout import ChannelLayout
-
         return ChannelLayout(self.io.ad_channels)
 
-    @cached_property
-    def solver(self):
-        """The rig's :class:`stewartd.rig.kinematics.KinematicsSolver` (preallocated, reused)."""
-        from stewartd.rig.kinematics import KinematicsSolver
-
-        return KinematicsSolver(self)
-
-    @cached_property
-    def nominal_body(self):
-        """The nominal payload as :class:`stewartd.rig.dynamics.BodyParameters` (sigma_bar)."""
-        from stewartd.rig.dynamics import BodyParameters
-
-        return BodyParameters.nominal(self)
+    def derived(self, name: str, make):
+        """``make(self)``, computed on the first call for ``name`` and kept on this rig (the
+        model is frozen, so it cannot go stale). The objects the mathematics derives from a rig
+        are cached here by the module that owns them (:func:`stewartd.rig.kinematics.solver_of`,
+        :func:`stewartd.rig.dynamics.nominal_body`): the schema knows nothing of them."""
+        cache = self.__dict__
+        key = "derived." + name
+        try:
+            return cache[key]
+        except KeyError:
+            value = cache[key] = make(self)
+            return value
 
     @property
     def force_scale_n_per_v(self) -> float:
@@ -956,7 +891,7 @@ _UNION_TAGS = {"parametric", "explicit"}
 
 #: the largest file :func:`load_rig` reads (a rig file is about 10 kB)
 MAX_RIG_FILE_BYTES = 1 << 20
-_TOO_DEEP = ("nests too deeply: arrays or inline tables nested deeper than the parser can "
+TOO_DEEP = ("nests too deeply: arrays or inline tables nested deeper than the parser can "
              "follow (a rig file nests two or three levels)")
 
 # A bad value is shown in its error bounded in length and depth: a value nested thousands of
@@ -1007,73 +942,6 @@ def validation_problems(err: ValidationError) -> list[tuple[str, str]]:
     return problems
 
 
-def validate_rig(rig: RigConfig) -> list[tuple[str, str]]:
-    """Checks that span sections and need the rig's mathematics. Returns (key_path, reason)."""
-    from stewartd.rig.geometry import neutral_heights_m
-    from stewartd.rig.kinematics import jacobian
-
-    problems: list[tuple[str, str]] = []
-    base, plat = rig.joints_m
-    heights = neutral_heights_m(base, plat, rig.legs.neutral_length_m)
-    if not np.all(np.isfinite(heights)):
-        bad = [i + 1 for i in range(6) if not np.isfinite(heights[i])]
-        problems.append(("legs.neutral_length_m",
-                         f"{rig.legs.neutral_length_m:g} m is shorter than the horizontal distance "
-                         f"between the joints of leg(s) {bad}: no neutral pose exists"))
-        return problems
-    if np.ptp(heights) > 1e-6:
-        problems.append(("geometry",
-                         f"the joints give unequal neutral heights {np.round(heights, 6).tolist()} m "
-                         f"for neutral_length_m {rig.legs.neutral_length_m:g} m: all six legs must "
-                         f"reach the neutral length at one height"))
-        return problems
-    if heights[0] <= 0:
-        problems.append(("legs.neutral_length_m", "the neutral platform would sit below the base"))
-        return problems
-    J = jacobian(rig, np.zeros(6))
-    sv = np.linalg.svd(J, compute_uv=False)
-    cond = sv[0] / sv[-1] if sv[-1] > 0 else math.inf
-    if not cond <= rig.workspace.max_condition_number:
-        problems.append(("geometry",
-                         f"the joints make the neutral pose singular: condition number of J is "
-                         f"{cond:.3g}, above workspace.max_condition_number "
-                         f"{rig.workspace.max_condition_number:g}"))
-    pay, unc = rig.payload, rig.uncertainty
-    for axis, key in enumerate(("com_offset_x_m", "com_offset_y_m", "com_offset_z_m")):
-        lo, hi = getattr(unc, key)
-        if not lo <= pay.com_offset_m[axis] <= hi:
-            problems.append((f"uncertainty.{key}",
-                             f"range [{lo:g}, {hi:g}] m does not contain the nominal "
-                             f"payload.com_offset_m[{axis}] = {pay.com_offset_m[axis]:g} m"))
-    for key in ("mass_scale", "inertia_scale"):
-        lo, hi = getattr(unc, key)
-        if not lo <= 1.0 <= hi:
-            problems.append((f"uncertainty.{key}",
-                             f"range [{lo:g}, {hi:g}] does not contain the nominal scale 1"))
-    for key in ("bulk_modulus_pa", "dead_volume_m3"):
-        lo, hi = getattr(unc, key)
-        nominal = getattr(rig.hydraulics, key)
-        if not lo <= nominal <= hi:
-            problems.append((f"uncertainty.{key}",
-                             f"range [{lo:g}, {hi:g}] does not contain the nominal "
-                             f"hydraulics.{key} = {nominal:g}"))
-    return problems
-
-
-def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
-    """Validate a parsed TOML document. Raises :class:`ConfigError` naming ``source``."""
-    try:
-        rig = RigConfig.model_validate(data)
-    except ValidationError as err:
-        raise ConfigError(source, validation_problems(err)) from None
-    except RecursionError:
-        raise ConfigError(source, [("", _TOO_DEEP)]) from None
-    problems = validate_rig(rig)
-    if problems:
-        raise ConfigError(source, problems)
-    return rig
-
-
 def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
     """Apply ``key.path=VALUE`` overrides (VALUE in TOML syntax: ``2e4``, ``"pd"``, ``[1, 2]``)
     to a parsed rig document. An override of a key that does not exist is refused, like an
@@ -1091,7 +959,7 @@ def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
             problems.append((key, f"{raw.strip()!r} is not a TOML value (quote strings)"))
             continue
         except RecursionError:
-            problems.append((key, f"the value {_TOO_DEEP}"))
+            problems.append((key, f"the value {TOO_DEEP}"))
             continue
         node = data
         parts = key.split(".")
@@ -1149,32 +1017,6 @@ def read_rig_text(path: str | Path) -> str:
         raise ConfigError(source, [("", "not valid TOML: it starts with a byte-order mark "
                                         "(U+FEFF); save it as UTF-8 without one")])
     return text
-
-
-def load_rig(path: str | Path, overrides: list[str] | None = None) -> RigConfig:
-    """Read and validate a rig configuration file, with optional ``key.path=VALUE`` overrides.
-
-    Raises :class:`ConfigError` (a ``ValueError``) naming the file, and for each problem the key
-    path and the reason; a TOML syntax error names the line and column, a file that is not UTF-8
-    the offending byte (:func:`read_rig_text`). Users and groups are not looked up here
-    (:func:`system_problems`).
-    """
-    path = Path(path)
-    return rig_from_text(read_rig_text(path), str(path), overrides)
-
-
-def rig_from_text(text: str, source: str, overrides: list[str] | None = None) -> RigConfig:
-    """A rig from the text of a rig file (what :func:`load_rig` does once it has read the file;
-    a sweep's workers get the text, not the path). Problems name ``source``."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(source, [("", f"not valid TOML: {err}")]) from None
-    except RecursionError:
-        raise ConfigError(source, [("", _TOO_DEEP)]) from None
-    if overrides:
-        data = apply_overrides(data, overrides, source)
-    return parse_rig(data, source)
 
 
 # ---------------------------------------------------------------------------------------------

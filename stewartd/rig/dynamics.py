@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from stewartd.rig.geometry import rotation_entries, skew
-from stewartd.rig.kinematics import _as_pose, inverse_jacobian
+from stewartd.rig.kinematics import _as_pose, inverse_jacobian, solver_of
 
 if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
@@ -74,8 +74,14 @@ class BodyParameters:
         )
 
 
+def nominal_body(rig: RigConfig) -> BodyParameters:
+    """The nominal payload as :class:`BodyParameters` (sigma_bar): built on the first call and
+    kept on the rig (``RigConfig.derived``)."""
+    return rig.derived("nominal_body", BodyParameters.nominal)
+
+
 def _body(rig: RigConfig, body: BodyParameters | None) -> BodyParameters:
-    return rig.nominal_body if body is None else body
+    return nominal_body(rig) if body is None else body
 
 
 def _q_matrices(beta: float, gamma: float, beta_dot: float, gamma_dot: float):
@@ -206,7 +212,7 @@ def linkspace(rig: RigConfig, pose, pose_rate, body: BodyParameters | None = Non
     """
     pose = _as_pose(pose)
     rate = _as_pose(pose_rate)
-    y, J, Jd = rig.solver.jacobian_and_derivative(pose, rate)
+    y, J, Jd = solver_of(rig).jacobian_and_derivative(pose, rate)
     M, C, G = _workspace_terms(pose, rate, _body(rig, body))
     Ji = inverse_jacobian(J)
     JiT = Ji.T
@@ -266,5 +272,5 @@ def linkspace_inertia_many(rig: RigConfig, poses: np.ndarray, body: BodyParamete
                            J_inv: np.ndarray | None = None) -> np.ndarray:
     """M1 = J^-T M J^-1 (N, 6, 6) for poses (N, 6); pass ``J_inv`` to reuse inverses."""
     if J_inv is None:
-        J_inv = np.linalg.inv(rig.solver.jacobian_many(poses))
+        J_inv = np.linalg.inv(solver_of(rig).jacobian_many(poses))
     return np.swapaxes(J_inv, 1, 2) @ mass_matrix_many(poses, body) @ J_inv

@@ -15,7 +15,7 @@ Newton-Raphson, warm-started; it reports its iteration count and residual and ne
 pose it did not converge to.
 
 The module functions take a :class:`~stewartd.rig.config.RigConfig` and use its cached
-:class:`KinematicsSolver` (``rig.solver``). Functions ending in ``_many`` take poses of shape
+:class:`KinematicsSolver` (:func:`solver_of`). Functions ending in ``_many`` take poses of shape
 (N, 6) and are vectorised; the single-pose functions share their formulas
 (:mod:`stewartd.rig.geometry`) and are tuned for one call per control cycle.
 """
@@ -73,7 +73,7 @@ class ForwardResult:
 class KinematicsSolver:
     """Kinematics of one rig, with the joint data laid out for speed.
 
-    Build it once per rig (``rig.solver`` does); it holds no per-call state except the result of
+    Build it once per rig (``solver_of(rig)`` does); it holds no per-call state except the result of
     the last forward solve (``last``), which the control loop's monitoring reads, and that
     solve's final evaluation, which the next warm-started solve starts from (it changes no
     answer, see :meth:`solve_forward`).
@@ -413,34 +413,40 @@ def _as_pose(pose) -> np.ndarray:
     return arr
 
 
+def solver_of(rig: RigConfig) -> KinematicsSolver:
+    """The rig's :class:`KinematicsSolver` (preallocated, reused): built on the first call and
+    kept on the rig (``RigConfig.derived``), so that every caller shares one."""
+    return rig.derived("solver", KinematicsSolver)
+
+
 # -- module API (names used by the acceptance harness) -------------------------------------
 
 
 def inverse(rig: RigConfig, pose) -> np.ndarray:
     """Inverse kinematics: the six leg lengths (m) at ``pose``."""
-    return rig.solver.inverse(_as_pose(pose))
+    return solver_of(rig).inverse(_as_pose(pose))
 
 
 def jacobian(rig: RigConfig, pose) -> np.ndarray:
     """The analytic Jacobian J (6, 6) of docs/paper-notes.md section 2 at ``pose``."""
-    return rig.solver.jacobian(_as_pose(pose))
+    return solver_of(rig).jacobian(_as_pose(pose))
 
 
 def jacobian_derivative(rig: RigConfig, pose, pose_rate) -> np.ndarray:
     """dJ/dt (6, 6) at ``pose`` moving at ``pose_rate`` (Euler-angle rates)."""
-    return rig.solver.jacobian_and_derivative(_as_pose(pose), _as_pose(pose_rate))[2]
+    return solver_of(rig).jacobian_and_derivative(_as_pose(pose), _as_pose(pose_rate))[2]
 
 
 def solve_forward(rig: RigConfig, lengths, guess=None) -> ForwardResult:
     """Forward kinematics with its status; never raises for a failed solve."""
-    return rig.solver.solve_forward(lengths, guess)
+    return solver_of(rig).solve_forward(lengths, guess)
 
 
 def forward(rig: RigConfig, lengths, guess=None) -> np.ndarray:
     """Forward kinematics: the pose whose leg lengths are ``lengths``, by Newton-Raphson from
     ``guess`` (default: the neutral pose). Raises :class:`ForwardKinematicsError` when the solve
     does not converge to the configured tolerance; the error carries iterations and residual."""
-    result = rig.solver.solve_forward(lengths, guess)
+    result = solver_of(rig).solve_forward(lengths, guess)
     if not result.converged:
         raise ForwardKinematicsError(
             f"forward kinematics failed: {result.reason}", result.iterations, result.residual_m,
@@ -450,12 +456,12 @@ def forward(rig: RigConfig, lengths, guess=None) -> np.ndarray:
 
 def inverse_many(rig: RigConfig, poses) -> np.ndarray:
     """Leg lengths (N, 6) for poses (N, 6)."""
-    return rig.solver.legs_many(poses)[0]
+    return solver_of(rig).legs_many(poses)[0]
 
 
 def jacobian_many(rig: RigConfig, poses) -> np.ndarray:
     """Jacobians (N, 6, 6) for poses (N, 6)."""
-    return rig.solver.jacobian_many(poses)
+    return solver_of(rig).jacobian_many(poses)
 
 
 def inverse_jacobian(J: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stewartd.rig.kinematics import _as_pose, _as_poses
+from stewartd.rig.kinematics import _as_pose, _as_poses, solver_of
 
 if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
@@ -129,7 +129,7 @@ def check_poses(rig: RigConfig, poses, margin_m: float | None = None) -> Workspa
     pass 0 for the bare stroke."""
     poses = _as_poses(poses)
     lo, hi = _leg_limits(rig, margin_m)
-    solver = rig.solver
+    solver = solver_of(rig)
     finite = np.isfinite(poses).all(axis=1)
     y, _ = solver.legs_many(poses)
     cond = np.full(len(poses), np.inf)
@@ -162,7 +162,7 @@ def pose_accepted(rig: RigConfig, pose: np.ndarray) -> np.ndarray | None:
     limits = rig.pose_limits.as_array()
     if (np.abs(pose) > limits).any():
         return None
-    y, _, J = rig.solver.legs_and_jacobian(pose)
+    y, _, J = solver_of(rig).legs_and_jacobian(pose)
     lo, hi = _leg_limits(rig, None)
     if not (np.isfinite(y).all() and y.min() >= lo and y.max() <= hi):
         return None
@@ -188,7 +188,7 @@ def pose_refusal(rig: RigConfig, pose: np.ndarray) -> str:
     found = [Violation("axis", i, float(pose[i]), float(limits[i]), float(over[i]))
              for i in range(6) if over[i] > 0]
     if not found:
-        y, _, J = rig.solver.legs_and_jacobian(pose)
+        y, _, J = solver_of(rig).legs_and_jacobian(pose)
         lo, hi = _leg_limits(rig, None)
         for i in range(6):
             if not np.isfinite(y[i]):

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hal.base import BoardGone, BoardIOError, BoardStateError, BoardTimeout
+from hal.base import LINK_ERROR_KINDS, BoardGone, BoardIOError, BoardStateError, BoardTimeout
 from stewartd.control.channels import ChannelMap
 from stewartd.control.estimator import VelocityEstimator
 from stewartd.control.trajectory import (
@@ -40,8 +40,7 @@ from stewartd.control.trajectory import (
     smoothstep,
 )
 from stewartd.errors import StewartdError
-from stewartd.interfaces.recording import LINK_ERROR_KINDS
-from stewartd.rig.kinematics import inverse
+from stewartd.rig.kinematics import inverse, solver_of
 from stewartd.rig.workspace import pose_accepted, pose_refusal
 from stewartd.runtime.planner import InlinePlanner, PlanRefused
 from stewartd.runtime.supervisor import (
@@ -119,7 +118,7 @@ class LiveMove:
         self.ramp_s = None if ramp_s is None else float(ramp_s)
         self.rate_hz = float(rig.loop.rate_hz)
         self.n = len(sample_times(self.duration_s, self.rate_hz))
-        self._solver = rig.solver
+        self._solver = solver_of(rig)
         self.y_end = self._solver.inverse(self.b)
 
     def __len__(self) -> int:
@@ -250,6 +249,7 @@ class ControlLoop:
                  supervisor: Supervisor | None = None, good_cycles_to_standby: int = 20,
                  planner=None, transfer_controller=None):
         self.rig = rig
+        self._fk = solver_of(rig)  #: the rig's solver, kept: the cycle's forward kinematics
         self.board = board
         self.controller = controller
         self._standing = controller  # the law with its standing design (a run may bring its own)
@@ -445,7 +445,7 @@ class ControlLoop:
         law keeps it). The numpy code is the reference and serves where numba is missing or
         ``enable`` is False. Returns whether the forward kinematics, the costliest stage, is
         compiled."""
-        fast = self.rig.solver.use_compiled(enable)
+        fast = self._fk.use_compiled(enable)
         self.channels.use_compiled(enable)
         self.estimator.use_compiled(enable)
         for law in {id(c): c for c in (self._standing, self.controller,
@@ -706,7 +706,7 @@ class ControlLoop:
         if y.min() < legs.min_length_m or y.max() > legs.max_length_m:
             raise CommandRejected(f"setpoint refused: leg lengths {np.round(y, 4).tolist()} m leave "
                                   f"the stroke [{legs.min_length_m}, {legs.max_length_m}] m")
-        fk = self.rig.solver.solve_forward(y, self.pose_cmd.copy())
+        fk = self._fk.solve_forward(y, self.pose_cmd.copy())
         if not fk.converged:
             raise CommandRejected(f"setpoint refused: no pose has these leg lengths "
                                   f"({fk.reason or 'the forward kinematics did not converge'})")
@@ -877,7 +877,7 @@ class ControlLoop:
         channels.read_into(v, y, pressures)
         yd = self.estimator.update(y)
         self.y_dot[:] = yd
-        fk = self.rig.solver.solve_forward(y, self._fk_guess)
+        fk = self._fk.solve_forward(y, self._fk_guess)
         fk_ok = fk.converged
         if fk_ok:
             self.pose_meas[:] = fk.pose

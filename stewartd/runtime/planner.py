@@ -41,6 +41,7 @@ from stewartd.control.trajectory import (
     sample,
 )
 from stewartd.errors import StewartdError
+from stewartd.rig.kinematics import solver_of
 from stewartd.runtime import shm
 
 if TYPE_CHECKING:
@@ -289,7 +290,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
     import signal
     import tomllib
 
-    from stewartd.rig.config import parse_rig
+    from stewartd.rig.loader import parse_rig
 
     # a Ctrl-C, a terminal's SIGHUP or any signal to the process group is for the daemon,
     # which decides (it parks, then closes this process; the daemon's module docstring,
@@ -307,7 +308,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
             os.sched_setaffinity(0, os.sched_getaffinity(0) - {rig.loop.cpu} or os.sched_getaffinity(0))
         except OSError:
             pass
-    rig.solver  # noqa: B018 (build the cached solver before the first request)
+    solver_of(rig)  # noqa: B018 (build the cached solver before the first request)
     made: set[str] = set()  # this process's plan files the daemon has not handed back yet
     try:
         _serve(conn, rig, made)

@@ -43,7 +43,7 @@ class Job:
 
 def run_case(job: Job) -> dict:
     """One case, in a worker: a plain dict (the result row)."""
-    from stewartd.rig.config import rig_from_text
+    from stewartd.rig.loader import rig_from_text
     from stewartd.runtime.sim import run_scenario
 
     t0 = time.perf_counter()

@@ -15,7 +15,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import pytest
 
-from stewartd.rig.config import load_rig, read_rig_text
+from stewartd.rig.config import read_rig_text
+from stewartd.rig.loader import load_rig
 from stewartd.runtime import sweep as runner
 from stewartd.studies import sweep as plan
 from stewartd.studies.scenario import load_scenario

@@ -30,7 +30,7 @@ from hal.can.emulator import CanBoardEmulator
 from hal.serial.board import SerialBoard
 from hal.serial.emulator import BoardEmulator
 from hal.sil.board import SilBoard
-from stewartd.rig.config import load_rig
+from stewartd.rig.loader import load_rig
 from tests.conftest import RIG_FILES
 
 

@@ -31,7 +31,7 @@ from hal.can.emulator import CanBoardEmulator
 from hal.emulation import LinkFault
 from hal.serial.board import SerialBoard
 from hal.serial.emulator import BoardEmulator
-from stewartd.rig.config import load_rig
+from stewartd.rig.loader import load_rig
 from stewartd.runtime.assembly import assemble
 from stewartd.runtime.loop import CommandRefused, State
 from tests.conftest import RIG_FILES

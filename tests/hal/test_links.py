@@ -19,7 +19,7 @@ from hal.links import (
     serial_command_frame_bytes,
     serial_sample_frame_bytes,
 )
-from stewartd.rig.config import parse_rig
+from stewartd.rig.loader import parse_rig
 from tests.conftest import REPO_ROOT
 
 

@@ -47,7 +47,7 @@ def test_a_hardware_board_daemon_imports_neither_numba_nor_matplotlib():
         registry.BACKENDS["stand-in"] = ("__main__", "StandIn")
         import stewartd.cli.daemon  # noqa: F401
         import stewartd.runtime.daemon  # noqa: F401
-        from stewartd.rig.config import load_rig
+        from stewartd.rig.loader import load_rig
         from stewartd.runtime.assembly import assemble
 
         asm = assemble(load_rig("config/prototype.toml"), "stand-in")

@@ -18,7 +18,7 @@ from hal.can.board import CanBoard
 from hal.can.emulator import CanBoardEmulator
 from hal.emulation import LinkFault
 from hal.links import can_frame_bits
-from stewartd.rig.config import load_rig
+from stewartd.rig.loader import load_rig
 from tests.conftest import RIG_FILES
 
 #: wall-clock tests (a real process or emulator thread on the realtime clock): tools/test

@@ -13,6 +13,8 @@ from hal.sil import Fault, HydraulicPlant, PlantOverrides
 from hal.sil import kernel as K
 from hal.sil.stand import LegTestStand
 from stewartd.rig import dynamics as dyn
+from stewartd.rig.dynamics import nominal_body
+from stewartd.rig.kinematics import solver_of
 
 DT = 1e-3  # the control period the plant is stepped with
 
@@ -345,7 +347,7 @@ def test_ad_delay_holds_back_the_samples(motion_bed):
     data = motion_bed.model_dump()
     data["sil"]["ad_delay_samples"] = 3
     data["sil"]["lvdt_noise_m"] = 0.0
-    from stewartd.rig.config import parse_rig
+    from stewartd.rig.loader import parse_rig
 
     delayed = HydraulicPlant(parse_rig(data, "delayed"), seed=0)
     data["sil"]["ad_delay_samples"] = 0
@@ -410,7 +412,7 @@ def test_kernel_rigid_body_equals_stewartd_dynamics(motion_bed):
         np.testing.assert_allclose(h, C_ref @ qd + G_ref, rtol=1e-10, atol=1e-8)
         y, n, J = np.empty(6), np.empty((3, 6)), np.empty((6, 6))
         K.legs(q, plant_B(motion_bed), plant_P(motion_bed), motion_bed.neutral_height_m, R, dR, y, n, J)
-        np.testing.assert_allclose(J, motion_bed.solver.jacobian(q), atol=1e-13)
+        np.testing.assert_allclose(J, solver_of(motion_bed).jacobian(q), atol=1e-13)
 
 
 def plant_B(rig):
@@ -427,7 +429,7 @@ def test_overrides_change_the_plant_not_the_nominal_model(motion_bed):
     rod = 9.0 * 9.80665 * motion_bed.neutral_height_m / motion_bed.legs.neutral_length_m
     np.testing.assert_allclose(heavy.static_leg_loads_n() - rod,
                                1.5 * (nominal.static_leg_loads_n() - rod), rtol=1e-9)
-    assert motion_bed.nominal_body.mass_kg == 2000.0
+    assert nominal_body(motion_bed).mass_kg == 2000.0
     assert heavy.truth.pose.tolist() == [0.0] * 6
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stewartd.rig.config import load_rig
+from stewartd.rig.loader import load_rig
 from stewartd.runtime.assembly import assemble
 from stewartd.runtime.loop import State
 from stewartd.studies.scenario import load_scenario

@@ -17,7 +17,7 @@ from stewartd.control.channels import ChannelMap
 from stewartd.control.controllers import make_controller
 from stewartd.control.design import compute_design
 from stewartd.control.estimator import VelocityEstimator
-from stewartd.rig.config import load_rig
+from stewartd.rig.loader import load_rig
 from tests.conftest import RIG_FILES
 from tests.stewartd.control.engaged_run import engaged_run
 

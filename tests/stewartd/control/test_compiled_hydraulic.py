@@ -21,7 +21,7 @@ from hypothesis.extra.numpy import arrays
 
 from stewartd.control.controllers.hydraulic import HydraulicAwareController
 from stewartd.control.design import compute_design
-from stewartd.rig.config import parse_rig
+from stewartd.rig.loader import parse_rig
 from tests.conftest import RIG_FILES
 from tests.stewartd.control.engaged_run import engaged_run
 

@@ -18,8 +18,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stewartd.control.design import compute_design, nominal_M1
-from stewartd.rig.config import load_rig
-from stewartd.rig.dynamics import linkspace
+from stewartd.rig.dynamics import linkspace, nominal_body
+from stewartd.rig.loader import load_rig
 
 CONFIG = Path(__file__).resolve().parents[3] / "config"
 COM_FIXED = [f"uncertainty.com_offset_{a}_m=[0.0, 0.0]" for a in "xyz"]
@@ -120,7 +120,7 @@ def test_paired_scale_corners_give_lambda_E_one_third(mass_inertia_rig):
     rig = mass_inertia_rig
     M1_bar = M1_at_neutral(rig)
     for s in rig.uncertainty.mass_scale:
-        M1 = M1_at_neutral(rig, rig.nominal_body.scaled(s, s))
+        M1 = M1_at_neutral(rig, nominal_body(rig).scaled(s, s))
         E = M1_bar @ np.linalg.inv(M1) - np.eye(6)
         np.testing.assert_allclose(E, (1 / s - 1) * np.eye(6), atol=1e-9)  # inversion rounding
         assert np.linalg.norm(E, 2) == pytest.approx(1 / 3, abs=1e-9)
@@ -135,7 +135,7 @@ def test_lambda_E_is_the_max_over_all_corners_of_the_mass_inertia_box(mass_inert
     M1_bar = M1_at_neutral(rig)
     corners = []
     for sm, si in itertools.product(u.mass_scale, u.inertia_scale):
-        M1 = M1_at_neutral(rig, rig.nominal_body.scaled(sm, si))
+        M1 = M1_at_neutral(rig, nominal_body(rig).scaled(sm, si))
         corners.append(float(np.linalg.norm(M1_bar @ np.linalg.inv(M1) - np.eye(6), 2)))
     # sanity of the hand values: the paired corners are 1/3, the mixed ones more (J^-T D J^T
     # with D = diag(-1/3 I, +1/3 I) is not normal)
@@ -151,7 +151,7 @@ def test_lambda_E_with_one_scale_fixed_is_the_max_over_its_two_ends(mass_inertia
     rig = rig_with(mass_inertia_rig, [*COM_FIXED, "uncertainty.inertia_scale=[1.0, 1.0]"])
     M1_bar = M1_at_neutral(rig)
     hand = max(float(np.linalg.norm(M1_bar @ np.linalg.inv(
-        M1_at_neutral(rig, rig.nominal_body.scaled(sm, 1.0))) - np.eye(6), 2))
+        M1_at_neutral(rig, nominal_body(rig).scaled(sm, 1.0))) - np.eye(6), 2))
         for sm in rig.uncertainty.mass_scale)
     assert hand > 1 / 3  # mass alone: not a multiple of the identity
     assert neutral_design(rig).lambda_E == pytest.approx(hand, rel=1e-9)  # same norms

@@ -29,7 +29,7 @@ from hypothesis.extra.numpy import arrays
 from scipy.signal import cont2discrete
 
 from stewartd.control.estimator import VelocityEstimator
-from stewartd.rig.config import load_rig
+from stewartd.rig.loader import load_rig
 
 MOTION_BED = Path(__file__).resolve().parents[3] / "config" / "motion-bed.toml"
 

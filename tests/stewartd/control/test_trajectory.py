@@ -38,6 +38,7 @@ from stewartd.control.trajectory import (
 )
 from stewartd.errors import StewartdError
 from stewartd.rig import kinematics as kin
+from stewartd.rig.kinematics import solver_of
 from stewartd.rig.workspace import AXES, check_poses, sample_reachable
 from stewartd.studies.scenario import load_scenario
 
@@ -306,7 +307,7 @@ def test_vectorised_jdot_qdot_matches_the_single_pose_solver(rig):
     rates = rng.uniform(-0.3, 0.3, size=(50, 6))
     got = jdot_qdot_many(rig, poses, rates, chunk=7)  # several chunks, one ragged
     for k in range(50):
-        _, _, Jd = rig.solver.jacobian_and_derivative(poses[k], rates[k])
+        _, _, Jd = solver_of(rig).jacobian_and_derivative(poses[k], rates[k])
         np.testing.assert_allclose(got[k], Jd @ rates[k], rtol=0, atol=1e-15)
 
 
@@ -737,7 +738,7 @@ def test_the_rounding_allowance_covers_the_leg_lengths_rounding(rig):
     c, sn = np.cos(P[:, 3:]), np.sin(P[:, 3:])
     R = np.stack(rotation_entries(c[:, 0], sn[:, 0], c[:, 1], sn[:, 1], c[:, 2], sn[:, 2]),
                  axis=-1).reshape(len(P), 3, 3)
-    solver = rig.solver
+    solver = solver_of(rig)
     legs = (R @ solver.platform_m.astype(np.longdouble)
             + solver._offset.astype(np.longdouble) + P[:, :3, None])
     exact = np.sqrt((legs * legs).sum(axis=1))

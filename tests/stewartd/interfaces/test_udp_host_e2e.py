@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from stewartd.interfaces import host_protocol as hp
+from stewartd.rig.kinematics import solver_of
 from tests.conftest import REPO_ROOT
 from tests.stewartd.interfaces.udp_support import daemon_status, free_udp_port, stop_daemon
 
@@ -192,25 +193,25 @@ def test_1b_cueing_packets_go_through_the_washout_to_a_tilt(rig):
 def test_1c_length_packets_are_followed_as_the_pose_they_give(rig):
     """Six leg lengths a packet (a host with its own kinematics): the daemon's FK turns them
     into the pose that is followed; lengths beyond the stroke are refused out_of_workspace."""
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
 
     proc, sock, host = rig
     r_cfg = load_rig(REPO_ROOT / CONFIG)
     target = np.array([0.0, 0.0, 0.0, math.radians(0.5), 0.0, 0.0])
     for k in range(60):  # ramp to the target over a second at 60 Hz, then hold it
         pose = target * min(1.0, (k + 1) / 50)
-        r = host.ask(hp.Kind.LENGTH, tuple(r_cfg.solver.inverse(pose)))
+        r = host.ask(hp.Kind.LENGTH, tuple(solver_of(r_cfg).inverse(pose)))
         assert r.status is hp.Status.ACCEPTED, r
         time.sleep(1 / 60)
     time.sleep(0.3)
-    r = host.ask(hp.Kind.LENGTH, tuple(r_cfg.solver.inverse(target)))
+    r = host.ask(hp.Kind.LENGTH, tuple(solver_of(r_cfg).inverse(target)))
     assert abs(r.pose[3] - target[3]) < math.radians(0.1), math.degrees(r.pose[3])
-    long = list(r_cfg.solver.inverse(target))
+    long = list(solver_of(r_cfg).inverse(target))
     long[0] = r_cfg.legs.max_length_m + 0.01
     r = host.ask(hp.Kind.LENGTH, tuple(long))
     assert r.status is hp.Status.REFUSED and r.reason is hp.Reason.OUT_OF_WORKSPACE, r
     for k in range(50):  # back to neutral for the next tests
-        host.ask(hp.Kind.LENGTH, tuple(r_cfg.solver.inverse(target * (1 - (k + 1) / 50))))
+        host.ask(hp.Kind.LENGTH, tuple(solver_of(r_cfg).inverse(target * (1 - (k + 1) / 50))))
         time.sleep(1 / 60)
     time.sleep(0.3)
 

@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stewartd.rig.config import load_rig
+from stewartd.rig.kinematics import solver_of
+from stewartd.rig.loader import load_rig
 from tests.conftest import RIG_FILES
 
 pytest.importorskip("numba")
@@ -22,8 +23,8 @@ POSE_ATOL = 1e-9
 def _pair(path, overrides=None):
     """Two solvers of one rig: numpy's and the compiled one (fresh rigs: the session's are
     shared with tests that assemble loops)."""
-    numpy_solver = load_rig(path, overrides).solver
-    compiled_solver = load_rig(path, overrides).solver
+    numpy_solver = solver_of(load_rig(path, overrides))
+    compiled_solver = solver_of(load_rig(path, overrides))
     assert compiled_solver.use_compiled() and compiled_solver.compiled
     assert not numpy_solver.compiled
     return numpy_solver, compiled_solver
@@ -121,6 +122,6 @@ def test_the_guess_is_never_modified(solvers):
 
 def test_use_compiled_false_goes_back_to_numpy(solvers):
     path = RIG_FILES["prototype"]
-    solver = load_rig(path).solver
+    solver = solver_of(load_rig(path))
     assert solver.use_compiled()
     assert not solver.use_compiled(False) and not solver.compiled

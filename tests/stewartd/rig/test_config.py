@@ -24,12 +24,11 @@ from stewartd.rig.config import (
     MAX_RIG_FILE_BYTES,
     ParametricGeometry,
     RigConfig,
-    load_rig,
-    parse_rig,
     permitted_ids,
     system_problems,
 )
 from stewartd.rig.kinematics import inverse
+from stewartd.rig.loader import load_rig, parse_rig
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 MOTION_BED = REPO_ROOT / "config" / "motion-bed.toml"

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from stewartd.rig import dynamics as dyn
 from stewartd.rig import kinematics as kin
-from stewartd.rig.dynamics import BodyParameters
+from stewartd.rig.dynamics import BodyParameters, nominal_body
 
 H = 1e-6  # central-difference step (m, rad)
 
@@ -202,7 +202,7 @@ def test_batched_mass_matrix_matches_single(rig):
 
 
 def test_nominal_body_is_the_configured_payload(motion_bed):
-    body = motion_bed.nominal_body
+    body = nominal_body(motion_bed)
     assert body.mass_kg == 2000.0 and body.inertia_kg_m2 == (2000.0, 2000.0, 4000.0)
     np.testing.assert_array_equal(dyn.mass_matrix(motion_bed, np.zeros(6)),
                                   dyn.mass_matrix(motion_bed, np.zeros(6), body))

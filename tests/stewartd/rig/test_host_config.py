@@ -8,7 +8,8 @@ from __future__ import annotations
 import pytest
 
 from stewartd.errors import ConfigError
-from stewartd.rig.config import host_warnings, read_host_key, read_rig_text, rig_from_text
+from stewartd.rig.config import host_warnings, read_host_key, read_rig_text
+from stewartd.rig.loader import rig_from_text
 from tests.conftest import RIG_FILES
 
 

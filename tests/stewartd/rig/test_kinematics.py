@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from stewartd.errors import ForwardKinematicsError
 from stewartd.rig import kinematics as kin
+from stewartd.rig.kinematics import solver_of
 from stewartd.rig.workspace import check_poses, sample_boundary, sample_reachable
 
 # Central differences with h = 1e-6 on lengths of about 1 m: truncation ~h^2 = 1e-12, rounding
@@ -166,7 +167,7 @@ def test_warm_fk_one_control_period_needs_few_iterations(motion_bed):
     assert result.iterations <= 3
     assert result.residual_m <= motion_bed.kinematics.fk_tolerance_m
     np.testing.assert_allclose(result.pose, q_now, atol=FK_ATOL)
-    assert motion_bed.solver.last is result  # available to monitoring
+    assert solver_of(motion_bed).last is result  # available to monitoring
 
 
 def test_fk_failure_raises_with_iterations_and_residual(motion_bed):
@@ -191,7 +192,7 @@ def test_fk_refuses_invalid_lengths(motion_bed, bad):
 
 
 def test_fk_iteration_cap_is_respected(motion_bed):
-    from stewartd.rig.config import parse_rig
+    from stewartd.rig.loader import parse_rig
 
     data = motion_bed.model_dump()
     data["kinematics"]["fk_max_iterations"] = 1
@@ -209,7 +210,7 @@ def test_fk_does_not_alias_guess(motion_bed):
     assert result.iterations == 0 and result.converged
     result.pose[0] = 1.0
     assert guess[0] == 0.0
-    assert motion_bed.solver.neutral_pose[0] == 0.0
+    assert solver_of(motion_bed).neutral_pose[0] == 0.0
 
 
 def test_pose_shape_is_checked(motion_bed):
@@ -222,7 +223,7 @@ def test_pose_shape_is_checked(motion_bed):
 def test_fk_fast_path_legs_and_jacobian_match_inverse_and_jacobian(rig):
     # solve_forward's own evaluation (one product for the legs, one for J's outer products)
     # against the single-pose IK and J: the same quantities to rounding.
-    solver = rig.solver
+    solver = solver_of(rig)
     for q in sample_reachable(rig, 50, seed=5):
         trig, M, buf, y = solver._fk_legs(q.tolist())
         np.testing.assert_allclose(y, kin.inverse(rig, q), rtol=0, atol=1e-14)

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from stewartd.rig.config import parse_rig
+from stewartd.rig.kinematics import solver_of
+from stewartd.rig.loader import parse_rig
 from stewartd.rig.workspace import check_pose, check_poses, sample_boundary, sample_reachable
 
 
@@ -76,7 +77,7 @@ def test_condition_number_limit(motion_bed):
     sing = [v for v in check.violations if v.kind == "singular"]
     assert sing and sing[0].value == pytest.approx(check.condition_number)
     assert check.condition_number > 2.5
-    assert np.linalg.cond(strict.solver.jacobian(np.asarray(q))) == pytest.approx(check.condition_number)
+    assert np.linalg.cond(solver_of(strict).jacobian(np.asarray(q))) == pytest.approx(check.condition_number)
 
 
 def test_many_poses_first_failure_and_agreement_with_single(motion_bed):

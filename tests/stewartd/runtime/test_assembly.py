@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hal.base import BoardStateError
-from stewartd.rig.config import parse_rig
+from stewartd.rig.loader import parse_rig
 from stewartd.runtime.assembly import AssemblyError, assemble
 from stewartd.runtime.loop import State
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stewartd.rig.config import parse_rig
 from stewartd.rig.layout import PRESSURES
+from stewartd.rig.loader import parse_rig
 from stewartd.runtime.sim import run_scenario
 from stewartd.runtime.supervisor import CycleMeasurement, Supervisor
 from stewartd.studies.scenario import load_scenario

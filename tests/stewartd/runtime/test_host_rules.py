@@ -10,7 +10,8 @@ import pytest
 
 from stewartd.interfaces.endpoint import Peer
 from stewartd.interfaces.messages import COMMANDS, CommandRefused, Setpoint
-from stewartd.rig.config import read_rig_text, rig_from_text
+from stewartd.rig.config import read_rig_text
+from stewartd.rig.loader import rig_from_text
 from stewartd.runtime.assembly import assemble
 from stewartd.runtime.daemon import Daemon
 from stewartd.runtime.loop import State

@@ -8,6 +8,7 @@ import pytest
 from hal.sil import Fault as PlantFault
 from hal.sil.board import SilBoard
 from stewartd.control.controllers import make_controller
+from stewartd.rig.kinematics import solver_of
 from stewartd.runtime.loop import CommandRefused, ControlLoop, State, settled_pose
 from stewartd.runtime.supervisor import CommandRejected
 
@@ -43,7 +44,7 @@ def engaged(rig):
 def test_off_to_standby_then_engage_from_settled_to_neutral(motion_bed):
     settled = settled_pose(motion_bed)
     # the settled pose is just above the cushion margin on every leg
-    y = motion_bed.solver.inverse(settled)
+    y = solver_of(motion_bed).inverse(settled)
     np.testing.assert_allclose(y, motion_bed.legs.min_length_m + motion_bed.supervisor.cushion_margin_m + 0.005,
                                atol=1e-9)
     loop, board = make_loop(motion_bed, initial_pose=settled)
@@ -60,8 +61,8 @@ def test_off_to_standby_then_engage_from_settled_to_neutral(motion_bed):
     # of the pump's flow, plus the ramps (1 s): what the pump can deliver, and within the
     # 12 s a motion-base host allows
     h = motion_bed.hydraulics
-    start = motion_bed.solver.inverse(loop._traj.a)  # where the platform was (near settled)
-    oil = h.piston_area_m2 * float(np.abs(start - motion_bed.solver.inverse(np.zeros(6))).sum())
+    start = solver_of(motion_bed).inverse(loop._traj.a)  # where the platform was (near settled)
+    oil = h.piston_area_m2 * float(np.abs(start - solver_of(motion_bed).inverse(np.zeros(6))).sum())
     assert duration == pytest.approx(oil / (0.9 * h.pump_flow_m3_s) + 1.0, rel=1e-9)
     assert duration <= 12.0
     rows = run(loop, board, duration + 1.0, record=lambda lp, b: (
@@ -206,7 +207,7 @@ def test_a_streaming_host_whose_setpoints_are_refused_is_not_silent(motion_bed):
     assert loop.state is State.FAULT and loop.fault.code == "host_timeout"
     # a length packet refused (outside the stroke) counts as the host's too
     loop2, board2 = engaged(motion_bed)
-    loop2.setpoint_lengths(motion_bed.solver.inverse(np.array([0, 0, 0.005, 0, 0, 0])))
+    loop2.setpoint_lengths(solver_of(motion_bed).inverse(np.array([0, 0, 0.005, 0, 0, 0])))
     bad = np.full(6, motion_bed.legs.max_length_m + 0.01)
     for _ in range(int((timeout + 0.5) / 0.02)):
         with pytest.raises(CommandRejected, match="stroke"):
@@ -230,7 +231,7 @@ def test_shutting_down_in_a_hold_fault_parks(motion_bed):
     assert loop.state is State.FAULT and not loop.regulating_fault  # parked: the valves at null
     run(loop, board, 0.05)
     assert np.all(loop.volts == 0)
-    np.testing.assert_allclose(loop.y_m, motion_bed.solver.inverse(loop.settled), atol=0.003)
+    np.testing.assert_allclose(loop.y_m, solver_of(motion_bed).inverse(loop.settled), atol=0.003)
     with pytest.raises(CommandRefused):
         loop.park_from_fault()
 
@@ -344,8 +345,8 @@ def test_the_loops_own_moves_follow_the_cruise_scaling_they_were_checked_with(mo
     for i, k in enumerate(ks):
         y, yd, ydd, p = move.at(int(k))
         np.testing.assert_allclose(p, pose[i], atol=1e-12)
-        np.testing.assert_allclose(y, motion_bed.solver.inverse(pose[i]), atol=1e-12)
-        np.testing.assert_allclose(yd, motion_bed.solver.jacobian(pose[i]) @ rate[i], atol=1e-12)
+        np.testing.assert_allclose(y, solver_of(motion_bed).inverse(pose[i]), atol=1e-12)
+        np.testing.assert_allclose(yd, solver_of(motion_bed).jacobian(pose[i]) @ rate[i], atol=1e-12)
     np.testing.assert_allclose(move.at(len(move) - 1)[3], b, atol=1e-15)
     # a move whose ramps do not fit is refused
     with pytest.raises(ValueError, match="ramps"):
@@ -382,7 +383,7 @@ def test_an_interpolated_host_stream_has_no_steps_and_one_period_of_latency(moti
     # no steps: the legs' command moves by at most what the signal's own leg speed allows in
     # one cycle (peak roll rate 2 pi f amp through J at neutral), with 50 % for the jitter
     # (a sample 3 ms early makes one line 20 % steeper) and the line's corners
-    J = motion_bed.solver.jacobian(np.zeros(6))
+    J = solver_of(motion_bed).jacobian(np.zeros(6))
     peak_leg_speed = float(np.abs(J[:, 3]).max()) * 2 * np.pi * f * amp
     steps = np.abs(np.diff(y[steady], axis=0)).max()
     assert steps <= 1.5 * peak_leg_speed * DT, (steps, peak_leg_speed * DT)
@@ -412,7 +413,7 @@ def test_a_hosts_jump_is_a_line_within_the_leg_speed_and_acceleration_that_the_l
     it without a fault (measured: true peak 0.168 m/s; a 16.7 ms line with its velocity
     clipped tripped leg_speed here at 0.2003 m/s, a line at full speed from rest peaked at
     0.202 and tripped it on a plant with 30 % less bulk modulus)."""
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
     from stewartd.runtime.assembly import assemble
     from tests.conftest import RIG_FILES
 
@@ -426,7 +427,7 @@ def test_a_hosts_jump_is_a_line_within_the_leg_speed_and_acceleration_that_the_l
                 loop.engage()
             asm.step()
         target = np.array([0.0, 0.0, 0.0, np.radians(1.0), 0.0, 0.0])
-        y_to = rig.solver.inverse(target)
+        y_to = solver_of(rig).inverse(target)
         y_from = loop.y_setpoint.copy()
         v, a = rig.workspace.max_leg_speed_m_s, rig.workspace.max_leg_accel_m_s2
         d = float(np.abs(y_to - y_from).max())
@@ -460,7 +461,7 @@ def test_a_hosts_jump_is_a_line_within_the_leg_speed_and_acceleration_that_the_l
 def test_a_length_setpoint_is_followed_as_the_pose_it_gives(motion_bed):
     loop, board = engaged(motion_bed)
     target = np.array([0.0, 0.0, 0.01, np.radians(0.5), 0.0, 0.0])
-    lengths = motion_bed.solver.inverse(target)
+    lengths = solver_of(motion_bed).inverse(target)
     loop.setpoint_lengths(lengths)
     np.testing.assert_allclose(loop.pose_cmd, target, atol=1e-9)  # the FK of the lengths
     run(loop, board, 1.0)

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+from stewartd.rig.kinematics import solver_of
 from stewartd.runtime.replay import ReplayError, read_log, replay
 from tests.conftest import REPO_ROOT
 
@@ -37,7 +38,7 @@ def test_a_stream_the_rig_can_follow_is_clean(motion_bed, tmp_path):
     assert r.clean and r.accepted == 180 and r.refused == 0 and r.final_state == "ENGAGED"
     # the platform followed: a 1 deg roll at 0.5 Hz moves the legs at a few cm/s (J at
     # neutral times 2 pi f amp), far inside the 0.15 m/s of the workspace
-    J = motion_bed.solver.jacobian(np.zeros(6))
+    J = solver_of(motion_bed).jacobian(np.zeros(6))
     expected = float(np.abs(J[:, 3]).max()) * 2 * math.pi * 0.5 * math.radians(1.0)
     assert 0.5 * expected < r.peak_leg_speed_m_s < 2.0 * expected
     assert r.saturated_fraction == 0.0 and r.min_cushion_margin_m > 0.3

@@ -54,7 +54,7 @@ def test_measured_pose_is_fk_of_quantised_lengths(pd_run, motion_bed):
 
 def test_the_paper_gains_limit_cycle(motion_bed):
     # Kv = 2e5 N s/m as printed: valves between their rails (the honest finding of issue 4)
-    from stewartd.rig.config import parse_rig
+    from stewartd.rig.loader import parse_rig
 
     data = motion_bed.model_dump()
     data["controller"]["kv_n_s_m"] = 2e5

@@ -17,7 +17,8 @@ from stewartd.control.trajectory import (
     quintic_move_limits,
     sample,
 )
-from stewartd.rig.config import parse_rig
+from stewartd.rig.kinematics import solver_of
+from stewartd.rig.loader import parse_rig
 from stewartd.runtime.supervisor import (
     CommandRejected,
     CycleMeasurement,
@@ -30,7 +31,7 @@ from stewartd.runtime.supervisor import (
 
 def healthy(rig):
     """Inputs of a platform at neutral, at rest, with healthy pressures."""
-    y = rig.solver.inverse(np.zeros(6))
+    y = solver_of(rig).inverse(np.zeros(6))
     lo, hi = rig.io.lvdt_range_v
     volts = np.zeros(20)
     volts[:6] = lo + (y - rig.legs.min_length_m) / rig.legs.stroke_m * (hi - lo)
@@ -267,7 +268,7 @@ def test_a_move_over_one_period_is_refused_and_the_refusal_names_the_minimum(rig
     message = str(info.value)
     assert isinstance(info.value, ValueError)
     minimum = quintic_min_duration_s(rig, np.zeros(6), HEAVE_25MM)
-    travel = abs(rig.solver.inverse(HEAVE_25MM)[0] - rig.solver.inverse(np.zeros(6))[0])
+    travel = abs(solver_of(rig).inverse(HEAVE_25MM)[0] - solver_of(rig).inverse(np.zeros(6))[0])
     shown = re.search(r"needs at least (\d+\.\d{3}) s", message)
     assert shown is not None, message
     # the minimum rounded up to the millisecond, so that a retry with the printed value passes

@@ -14,7 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stewartd.errors import ConfigError
-from stewartd.rig.config import apply_overrides, load_rig
+from stewartd.rig.config import apply_overrides
+from stewartd.rig.loader import load_rig
 from stewartd.rig.workspace import AXES
 from stewartd.studies.scenario import (
     BUILT_IN,

@@ -21,7 +21,7 @@ import pytest
 from stewartd.control.controllers.hydraulic import HydraulicAwareController
 from stewartd.control.design import compute_design
 from stewartd.errors import ConfigError
-from stewartd.rig.config import parse_rig
+from stewartd.rig.loader import parse_rig
 
 ROOT = Path(__file__).resolve().parents[4]
 MOTION_BED = ROOT / "config" / "motion-bed.toml"
@@ -388,7 +388,7 @@ def test_config_refuses_a_bad_gain_and_an_unknown_key():
 def short_runs(motion_bed):
     """paper-angular for 10 s (the shortest run with a whole-period window after the 5 s
     settle), seed 0, both laws through the daemon's loop and supervisor."""
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
     from stewartd.runtime.sim import run_scenario
     from stewartd.studies.scenario import load_scenario
 
@@ -477,7 +477,7 @@ def test_at_250_hz_with_an_ad_latency_the_scaled_gain_holds_and_the_full_one_doe
     pressure loop oscillates and the supervisor stops it (measured: chamber B1 at 114.5 bar
     0.6 s into the engage). A hold RMS below 0.2 V is quiet with room; the oscillation is
     several volts or a fault."""
-    from stewartd.rig.config import load_rig
+    from stewartd.rig.loader import load_rig
     from tests.conftest import RIG_FILES
 
     sets = ["loop.rate_hz=250", "sil.ad_delay_samples=1"]
