@@ -449,10 +449,13 @@ def test_stalled_clients_cannot_stretch_a_poll(path):
     server = CommandServer(path, handler, max_outbuf_bytes=64 * 1024)
     try:
         stalled, flooder, good = connect(path), connect(path), connect(path)
+        # accepted first, before anything is sent (on a loaded machine one 1 ms poll did not
+        # always accept all three: the accept is not what this test is about)
+        accepted = sum(server.poll(0.05).accepted for _ in range(20) if len(server.peers) < 3)
+        assert accepted == 3 and len(server.peers) == 3
         stalled.sendall(struct.pack(">I", 200) + b"\x81\xa1")  # half a frame, and nothing more
         flooder.sendall(b"".join(request(i, "status") for i in range(2000)))
         polls = [timed_poll(server, budget_s)]
-        assert polls[0][0].accepted == 3 and len(server.peers) == 3
         good.sendall(request(1, "faults"))
         polls += [timed_poll(server, budget_s) for _ in range(500)]
         worst_cpu = max(cpu for _, cpu, _ in polls)
