@@ -17,6 +17,7 @@ import heapq
 import os
 import tty
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -126,8 +127,8 @@ class EmulatedBoard:
         self._order += 1
         heapq.heappush(self._events, (due, self._order, kind, data))
 
-    def _due(self, now: float) -> list[tuple[str, object]]:
-        """The events due by ``now``, in order."""
+    def _due(self, now: float) -> list[tuple[str, Any]]:
+        """The events due by ``now``, in order (data: what the transport scheduled with it)."""
         out = []
         while self._events and self._events[0][0] <= now:
             _, _, kind, data = heapq.heappop(self._events)

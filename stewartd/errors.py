@@ -27,7 +27,7 @@ def require_matplotlib(feature: str):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as err:
-        if getattr(err, "name", "") and not err.name.startswith("matplotlib"):
+        if err.name and not err.name.startswith("matplotlib"):
             raise
         raise MissingExtra(feature, "plots", "matplotlib") from err
     return Figure, FigureCanvasAgg

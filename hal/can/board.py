@@ -32,12 +32,16 @@ time is the host's clock when its trigger went out (protocol 1 carries no board 
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hal.base import Board, BoardIOError, BoardTimeout
 from hal.can import protocol as p
 from hal.codes import Codes
+
+if TYPE_CHECKING:
+    import can
 
 HELLO_TIMEOUT_S = 0.5
 #: a frame whose sequence is one of this many triggers before the current one is late, not wrong
@@ -62,7 +66,7 @@ class CanBoard(Board):
         self.identity: str | None = None
         self.link_errors = {"framing": 0, "sequence": 0, "repeated": 0, "stale": 0,
                             "timeouts": 0, "watchdog": 0, "bus": 0}
-        self._bus = None
+        self._bus: can.BusABC | None = None
         self._sample_index = {can_id: k for k, can_id in enumerate(self.ids.samples)}
         self._per_frame = [min(p.CHANNELS_PER_FRAME, self.channels - k * p.CHANNELS_PER_FRAME)
                            for k in range(len(self.ids.samples))]

@@ -36,10 +36,14 @@ import os
 import select
 import threading
 import time
+from typing import TYPE_CHECKING
 
 from hal.can import protocol as p
 from hal.emulation import EmulatedBoard
 from hal.links import can_frame_bits
+
+if TYPE_CHECKING:
+    import can
 
 SLCAN_BITRATES = {"S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000,
                   "S5": 250_000, "S6": 500_000, "S7": 750_000, "S8": 1_000_000}
@@ -65,6 +69,7 @@ class CanBoardEmulator(EmulatedBoard):
         self._command_part: dict[int, bytes] = {}  # the frames of a command waiting for its pair
         self.hellos = self.triggers = 0
         self._t0 = time.monotonic()
+        self._bus: can.BusABC | None
         if transport == "virtual":
             import can
 
@@ -134,7 +139,7 @@ class CanBoardEmulator(EmulatedBoard):
                     _, flags, codes = p.decode_command(first, second)
                 except ValueError:
                     return  # frames of two cycles: not applied
-                self._command(t, codes, flags & p.FLAG_DUMP)
+                self._command(t, codes, bool(flags & p.FLAG_DUMP))
 
     # -- transports ------------------------------------------------------------------------
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import os
 import select
 import time
+from typing import Any
 
 import numpy as np
 
@@ -65,7 +66,7 @@ class SerialBoard(Board):
         self._conv = Codes(rig.io)
         self.identity: str | None = None
         self.link_errors = {"crc": 0, "framing": 0, "sequence": 0, "timeouts": 0, "watchdog": 0}
-        self._port = None
+        self._port: Any = None  # a serial.Serial once open (pyserial has no type stubs)
         self._reader = p.FrameReader()
         self._seq_out = 0
         self._last_seq: int | None = None
@@ -203,6 +204,7 @@ class SerialBoard(Board):
         self._fresh = False
         self._outstanding = False
         s = self._newest
+        assert s is not None  # _fresh: a sample was taken
         return s.board_time_us * 1e-6, self._conv.ad_volts(s.codes)
 
     def _write(self, valve_v, dump_open):

@@ -81,7 +81,7 @@ class BoardEmulator(EmulatedBoard):
             return
         if not isinstance(msg, p.Command):
             return
-        self._command(t, msg.codes, msg.flags & p.FLAG_DUMP)
+        self._command(t, msg.codes, bool(msg.flags & p.FLAG_DUMP))
         if self._fault("drop", t):
             return
         self._seq = (self._seq + 1) & 0xFFFF

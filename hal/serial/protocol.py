@@ -199,7 +199,7 @@ class FrameReader:
         self.crc_errors = self.cobs_errors = self.oversize = 0
 
     def feed(self, data: bytes) -> list[bytes]:
-        bodies = []
+        bodies: list[bytes] = []
         start = 0
         while True:
             end = data.find(b"\x00", start)

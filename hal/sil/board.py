@@ -32,9 +32,11 @@ class SilBoard(Board):
 
     def _read(self):
         plant = self.plant
+        assert plant is not None  # opened
         t = plant.time_s
         if t < plant.link_fault_until_s:
             f = plant.link_fault
+            assert f is not None  # a link fault is what sets link_fault_until_s
             # lockstep time does not pass while a read waits: the timeout is at once
             if f.kind == "board_timeout":
                 raise BoardTimeout(f"sil: no sample within {self.read_timeout_s * 1e3:.2f} ms "
@@ -54,14 +56,17 @@ class SilBoard(Board):
     def truth(self):
         """The simulated world's state (``PlantTruth``): for tests and for studies that set
         the measured against the true; the loop never sees it."""
+        assert self.plant is not None  # opened
         return self.plant.truth
 
     @property
     def active_faults(self) -> list:
         """The plant faults that have started so far."""
+        assert self.plant is not None  # opened
         return list(self.plant.active_faults)
 
     def advance(self, dt_s: float) -> None:
         """Step the plant by ``dt_s`` with the last written command (lockstep clock)."""
+        assert self.plant is not None  # opened
         self.plant.step(self._pending, dt_s, dump_open=self._dump)
         self._pending = None

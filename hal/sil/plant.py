@@ -190,7 +190,7 @@ class HydraulicPlant:
         self._faults = _FaultState()
         for f in faults:
             self.schedule(f)
-        self._delay = [None] * (rig.sil.ad_delay_samples + self.overrides.extra_delay_samples)
+        self._delay: list[np.ndarray | None] = [None] * (rig.sil.ad_delay_samples + self.overrides.extra_delay_samples)
         self._y = np.empty(6)
         self._yd = np.empty(6)
         # sensor scalings
@@ -383,12 +383,13 @@ class HydraulicPlant:
         while pending and pending[0].at_s <= t + 1e-12:
             f = pending.pop(0)
             self._faults.active.append(f)
+            i = -1 if f.leg is None else f.leg - 1  # a leg fault has its leg (Fault checks)
             if f.kind == "lvdt_break":
-                self._lvdt_break[f.leg - 1] = True
+                self._lvdt_break[i] = True
             elif f.kind == "lvdt_stuck":
-                self._lvdt_frozen[f.leg - 1] = self._lvdt_volts()[f.leg - 1]
+                self._lvdt_frozen[i] = self._lvdt_volts()[i]
             elif f.kind == "valve_stuck":
-                self._stuck[f.leg - 1] = float(np.clip(f.offset_v, self._da_lo, self._da_hi)) / self._valve_full_v
+                self._stuck[i] = float(np.clip(f.offset_v, self._da_lo, self._da_hi)) / self._valve_full_v
             elif f.kind == "supply_loss":
                 self._par[K.P_PUMPON] = 0.0
             elif f.kind == "noise_burst":
@@ -465,9 +466,9 @@ class HydraulicPlant:
             out = self._sensed[self._select]
         if self._delay:
             self._delay.append(out)
-            out = self._delay.pop(0)
-            if out is None:
-                out = self._delay[-1]
+            delayed = self._delay.pop(0)
+            if delayed is not None:  # else the line is still filling: the sample just taken
+                out = delayed
         return out
 
     @property

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from stewartd.rig.dynamics import BodyParameters, linkspace_inertia_many
+from stewartd.rig.dynamics import BodyParameters, linkspace_inertia_many, vec3
 from stewartd.rig.workspace import check_poses, sample_boundary, sample_reachable
 
 if TYPE_CHECKING:
@@ -110,7 +110,7 @@ def _sharpen(rig: RigConfig, pose: np.ndarray, body: BodyParameters, top: bool
     q, b = split(np.clip(res.x, [lo for lo, _ in bounds], [hi for _, hi in bounds]))
     if not _reachable(rig, q) or objective(np.concatenate([q, b.com_offset_m]) if free_com else q) > objective(x0):
         q, b = split(x0)
-    b = BodyParameters(b.mass_kg, b.inertia_kg_m2, tuple(float(v) for v in b.com_offset_m),
+    b = BodyParameters(b.mass_kg, b.inertia_kg_m2, vec3(b.com_offset_m),
                        b.gravity_m_s2)
     return _eig_extreme(rig, q, b, top), np.array(q, dtype=float), b
 

@@ -30,7 +30,7 @@ import reprlib
 import tomllib
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
@@ -967,7 +967,7 @@ _shown.maxlist = _shown.maxtuple = 8
 
 
 def _key_path(loc: tuple) -> str:
-    parts = []
+    parts: list[str] = []
     for i, part in enumerate(loc):
         # Discriminated unions add the tag to the location (geometry.parametric.x): drop it.
         if i == 1 and loc[0] == "geometry" and part in _UNION_TAGS:
@@ -1093,7 +1093,7 @@ def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
         except RecursionError:
             problems.append((key, f"the value {_TOO_DEEP}"))
             continue
-        node = data
+        node: Any = data
         parts = key.split(".")
         for part in parts[:-1]:
             node = node.get(part) if isinstance(node, dict) else None
@@ -1216,6 +1216,7 @@ def _resolve_daemon(rig: RigConfig) -> tuple[frozenset[int], frozenset[int], lis
         for i, name in enumerate(names):
             number, reason = _resolve(name, lookup, kind)
             if reason is None:
+                assert number is not None  # _resolve gives an id or a reason
                 found[kind].add(number)
             else:
                 problems.append((f"{key}[{i}]", reason))
@@ -1237,7 +1238,7 @@ def host_warnings(rig: RigConfig) -> list[tuple[str, str]]:
     """What ``[host]`` allows that a rig integrator should know, as (key_path, text):
     ``config check`` prints them and ``stewartd`` logs them at start."""
     h = rig.host
-    out = []
+    out: list[tuple[str, str]] = []
     if not h.enabled:
         return out
     if h.protocol == "stewartd" and not h.require_key:

@@ -34,6 +34,7 @@ Linkspace (eq. 6-9 as corrected): ``M1 y_ddot + C1 y_dot + G1 = u`` with
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -44,6 +45,12 @@ from stewartd.rig.kinematics import _as_pose, inverse_jacobian
 
 if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
+
+
+def vec3(values: Iterable[float]) -> tuple[float, float, float]:
+    """Three floats (an inertia diagonal, a centre of mass) as a 3-tuple."""
+    x, y, z = map(float, values)
+    return x, y, z
 
 
 @dataclass(frozen=True)
@@ -59,8 +66,8 @@ class BodyParameters:
     def nominal(cls, rig: RigConfig) -> BodyParameters:
         """The configured payload (sigma_bar, the controller's nominal model)."""
         p = rig.payload
-        return cls(float(p.mass_kg), tuple(map(float, p.inertia_kg_m2)),
-                   tuple(map(float, p.com_offset_m)), float(p.gravity_m_s2))
+        return cls(float(p.mass_kg), vec3(p.inertia_kg_m2), vec3(p.com_offset_m),
+                   float(p.gravity_m_s2))
 
     def scaled(self, mass_scale: float = 1.0, inertia_scale: float = 1.0,
                com_offset_m=None) -> BodyParameters:
@@ -68,9 +75,8 @@ class BodyParameters:
         return replace(
             self,
             mass_kg=self.mass_kg * mass_scale,
-            inertia_kg_m2=tuple(i * inertia_scale for i in self.inertia_kg_m2),
-            com_offset_m=self.com_offset_m if com_offset_m is None
-            else tuple(map(float, com_offset_m)),
+            inertia_kg_m2=vec3(i * inertia_scale for i in self.inertia_kg_m2),
+            com_offset_m=self.com_offset_m if com_offset_m is None else vec3(com_offset_m),
         )
 
 

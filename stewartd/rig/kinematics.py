@@ -23,6 +23,7 @@ The module functions take a :class:`~stewartd.rig.config.RigConfig` and use its 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -105,7 +106,7 @@ class KinematicsSolver:
         self._chord: np.ndarray | None = None
         self._rhs = np.asfortranarray(np.hstack([np.zeros((6, 1)), np.eye(6)]))
         # the compiled solve (stewartd.rig.compiled) once use_compiled() has loaded it
-        self._compiled = None
+        self._compiled: Callable[[np.ndarray, np.ndarray], ForwardResult] | None = None
 
     @property
     def compiled(self) -> bool:
@@ -296,8 +297,10 @@ class KinematicsSolver:
             result = self.last = self._compiled(target, q)
             return result
         if memo_hit:
+            assert memo is not None  # memo_hit says so
             trig, M, buf, y = memo[1]  # y(q) from the last solve's final iterate
         else:
+            assert q_l is not None  # a useless guess was replaced above
             trig, M, buf, y = self._fk_legs(q_l)
         tol2 = self.tolerance_m**2
         r = y - target

@@ -15,7 +15,7 @@ does not measure is NaN, and the checks that need it are skipped, said so at sta
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -54,8 +54,18 @@ class ChannelLayout:
     """Indices of each quantity in a board's AD sample."""
 
     names: tuple[str, ...]
+    # derived from names in __post_init__; declared (outside __init__, repr, == and hash) so
+    # that their types are known
+    _index: dict[str, int] = field(init=False, repr=False, compare=False)
+    lvdt_index: np.ndarray = field(init=False, repr=False, compare=False)
+    pressure_index: np.ndarray = field(init=False, repr=False, compare=False)
+    lvdt_contiguous: bool = field(init=False, repr=False, compare=False)
+    lvdt: slice | np.ndarray = field(init=False, repr=False, compare=False)
+    pressure_present: np.ndarray = field(init=False, repr=False, compare=False)
+    pressures_contiguous: bool = field(init=False, repr=False, compare=False)
+    pressures: slice | None = field(init=False, repr=False, compare=False)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         problems = layout_problems(self.names)
         if problems:
             raise ValueError("; ".join(problems))
