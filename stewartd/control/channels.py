@@ -4,6 +4,7 @@ converters and transducers do). The loop uses this on every read; nothing here k
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -34,7 +35,7 @@ class ChannelMap:
         self._pa_per_v = (phi - plo) / (pvhi - pvlo)
         self._pa_at_0v = plo - pvlo * self._pa_per_v
         self.lvdt_rails_v = (io.ad_range_v[0], io.ad_range_v[0] + (2**io.ad_bits - 1) * io.ad_step_v)
-        self._fast = None  # the compiled read_into (use_compiled)
+        self._fast: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None  # the compiled read_into (use_compiled)
 
     def use_compiled(self, enable: bool = True) -> bool:
         """Run :meth:`read_into` as one compiled call (:mod:`stewartd.control.compiled`, numba);

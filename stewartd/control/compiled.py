@@ -21,6 +21,7 @@ Importing this module imports numba; nothing in stewartd imports it unless asked
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from numba import njit
 from numba import types as nt
@@ -36,7 +37,7 @@ _OUT2 = nt.Array(nt.float64, 2, "A")
 _F = nt.float64
 _STATUS = nt.int64
 
-_opts = {"cache": True, "nogil": True}
+_opts: dict[str, Any] = {"cache": True, "nogil": True}  # Any: numba's njit types each keyword
 
 
 @njit(_STATUS(_OUT, _F, _F, _F, _OUT, _OUT), **_opts)

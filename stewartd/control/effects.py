@@ -91,13 +91,12 @@ class Effects:
         self.dt_s = float(dt_s)
         self._knee = config.soft_knee
         nyquist = 0.5 / self.dt_s
-        for kind, effects in (("sines", config.sines), ("noises", config.noises)):
-            for i, e in enumerate(effects):
-                top = e.frequency_hz if kind == "sines" else e.high_hz
-                field = "frequency_hz" if kind == "sines" else "high_hz"
-                if top >= nyquist:
-                    raise ValueError(f"{kind}[{i}].{field}: {top:g} Hz is not below the "
-                                     f"Nyquist frequency {nyquist:g} Hz of dt_s {dt_s:g} s")
+        tops = ([("sines", i, "frequency_hz", e.frequency_hz) for i, e in enumerate(config.sines)]
+                + [("noises", i, "high_hz", e.high_hz) for i, e in enumerate(config.noises)])
+        for kind, i, field, top in tops:
+            if top >= nyquist:
+                raise ValueError(f"{kind}[{i}].{field}: {top:g} Hz is not below the "
+                                 f"Nyquist frequency {nyquist:g} Hz of dt_s {dt_s:g} s")
         self._effects = (*config.sines, *config.noises)
         self._index = {e.name: i for i, e in enumerate(self._effects)}
         n = len(self._effects)

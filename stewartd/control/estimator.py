@@ -14,6 +14,7 @@ and the load vary with the payload and the supply pressure), its lag is known in
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -44,9 +45,9 @@ class VelocityEstimator:
         self._gamma = E[:2, 2].copy()
         self._gamma_col = self._gamma[:, None].copy()  # (2, 1): gamma y^T without np.outer
         self._x = np.zeros((2, 6))
-        self._prev = None
+        self._prev: np.ndarray | None = None
         self.velocity_m_s = np.zeros(6)
-        self._fast = None  # the compiled filter step (use_compiled)
+        self._fast: Callable[..., object] | None = None  # the compiled filter step (use_compiled)
 
     def use_compiled(self, enable: bool = True) -> bool:
         """Run the filtered derivative as one compiled call (:mod:`stewartd.control.compiled`,

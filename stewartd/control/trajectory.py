@@ -256,7 +256,7 @@ class SineProfile(Profile):
             if (arrays[1] < 0).any():
                 raise TrajectoryError(f"{axis}: frequencies must not be negative, got "
                                       f"{arrays[1].tolist()} Hz")
-            self._terms[a] = tuple(_frozen(x) for x in arrays)
+            self._terms[a] = (_frozen(arrays[0]), _frozen(arrays[1]), _frozen(arrays[2]))
 
     @classmethod
     def paper_angular(cls, duration_s: float = 30.0) -> SineProfile:

@@ -729,7 +729,8 @@ class HostCounters:
         return arrival in ACCEPTED_ARRIVALS
 
     def as_dict(self) -> dict:
-        out = {k: v for k, v in self.__dict__.items() if isinstance(v, int)}
+        out: dict[str, int | dict[str, int]] = {
+            k: v for k, v in self.__dict__.items() if isinstance(v, int)}
         out["malformed"] = {r.name.lower(): self.malformed[r] for r in Reason if self.malformed[r]}
         out["refused"] = {r.name.lower(): self.refused[r] for r in Reason if self.refused[r]}
         return out

@@ -207,9 +207,9 @@ def decode_command(data: bytes | bytearray | memoryview) -> MoogCommand:
     """A host's 32-byte command; raises only :class:`MoogProtocolError` (oversized before
     anything is read, then the size, then each float finite)."""
     _check_size(data, COMMAND.size)
-    word, *dof, spare = COMMAND.unpack(data)
-    _check_finite(dof)
-    return MoogCommand(word, *dof, spare)
+    word, roll, pitch, heave, surge, yaw, lateral, spare = COMMAND.unpack(data)
+    _check_finite((roll, pitch, heave, surge, yaw, lateral))
+    return MoogCommand(word, roll, pitch, heave, surge, yaw, lateral, spare)
 
 
 def encode_command(cmd: MoogCommand) -> bytes:

@@ -67,6 +67,7 @@ class MoogEndpoint(UdpHostEndpoint):
         self.session = session = decision.session
         action = decision.action
         if action is moog.Action.REFUSED:
+            assert decision.reason is not None  # every refusal in the rules has its reason
             self.counters.count_refused(moog.REFUSAL_COUNTER.get(decision.reason, hp.Reason.REFUSED))
             stats.errors += 1
         elif action is not moog.Action.NONE:
@@ -96,9 +97,11 @@ class MoogEndpoint(UdpHostEndpoint):
             s, w, h, r, p, y = pose
             model = Setpoint(pose=(s, w, h, math.degrees(r), math.degrees(p), math.degrees(y)),
                              interpolate=True)
+            assert self._handler is not None  # set_handler comes before serving
             self._handler("setpoint", model, host.peer)
             return
         name = action.value
+        assert self._handler is not None  # set_handler comes before serving
         self._handler(name, COMMANDS[name](), host.peer)
 
     def _moog_reply(self, host: _Host, session: moog.MoogSession, stats: PollStats) -> None:
@@ -109,8 +112,10 @@ class MoogEndpoint(UdpHostEndpoint):
         dof = moog.to_dof(view.pose, self.envelope) if view is not None else (math.nan,) * 6
         if any(v != v for v in dof):  # not known (FK has not converged): the base's neutral
             dof = self.envelope.neutral()
+        roll, pitch, heave, surge, yaw, lateral = dof
         reply = moog.MoogReply(moog.fault_word(faults, state), moog.discrete_io(state, reaction),
-                               moog.machine_state_word(mstate, session.mode), *dof)
+                               moog.machine_state_word(mstate, session.mode),
+                               roll, pitch, heave, surge, yaw, lateral)
         data = moog.encode_reply(reply)
         try:
             self._sock.sendto(data, host.address)

@@ -386,6 +386,7 @@ class UdpHostEndpoint(Endpoint):
             self._refuse(host, packet, hp.Reason.NOT_SUPPORTED, stats)
             return
         name, model = command
+        assert self._handler is not None  # set_handler comes before serving
         try:
             self._handler(name, model, host.peer)
         except CommandRefused as err:

@@ -76,7 +76,14 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from stewartd.errors import StewartdError
-from stewartd.interfaces.endpoint import Deferred, Endpoint, Peer, PollStats, new_client_id
+from stewartd.interfaces.endpoint import (
+    Deferred,
+    Endpoint,
+    Handler,
+    Peer,
+    PollStats,
+    new_client_id,
+)
 from stewartd.interfaces.framing import (
     BadFrame,
     FrameDecoder,
@@ -87,7 +94,6 @@ from stewartd.interfaces.framing import (
 )
 from stewartd.interfaces.messages import (
     COMMANDS,
-    Command,
     CommandRefused,
     Encoded,
     RequestError,
@@ -212,7 +218,7 @@ class CommandServer(Endpoint):
     kind = "unix"
 
     def __init__(self, path: str | os.PathLike,
-                 handler: Callable[[str, Command, Peer], Mapping | None], *,
+                 handler: Handler, *,
                  mode: int = 0o660, group: str | None = None, max_frame_bytes: int = 65536,
                  max_frame_bytes_readonly: int = 4096,
                  max_clients: int = 16, max_clients_per_uid: int = 8, reserved_clients: int | None = None,
@@ -241,10 +247,11 @@ class CommandServer(Endpoint):
         if type(reserved_clients) is not int or not 0 <= reserved_clients < max_clients:
             raise ServerSetupError(f"reserved_clients must be an integer in [0, max_clients), "
                                    f"got {reserved_clients!r}")
-        for name, value in (("lane_timeout_s", lane_timeout_s), ("idle_timeout_s", idle_timeout_s),
-                            ("frame_timeout_s", frame_timeout_s)):
-            if not (isinstance(value, (int, float)) and value > 0):
-                raise ServerSetupError(f"{name} must be a positive time, got {value!r}")
+        for name, seconds in (("lane_timeout_s", lane_timeout_s),
+                              ("idle_timeout_s", idle_timeout_s),
+                              ("frame_timeout_s", frame_timeout_s)):
+            if not (isinstance(seconds, (int, float)) and seconds > 0):
+                raise ServerSetupError(f"{name} must be a positive time, got {seconds!r}")
         if len(os.fsencode(self.path)) > _SUN_PATH_MAX:
             raise ServerSetupError(f"socket path {self.path} is longer than the {_SUN_PATH_MAX} "
                                    "bytes an AF_UNIX address holds")
@@ -327,7 +334,7 @@ class CommandServer(Endpoint):
                               "(is stewartd already running?)")
         os.unlink(path)
 
-    def set_handler(self, handler: Callable[[str, Command, Peer], Mapping | None], *,
+    def set_handler(self, handler: Handler, *,
                     on_internal_error=None, on_disconnect=None) -> None:
         """Replace the handler and its callbacks (the daemon takes its socket before it builds
         the loop, and answers ``starting`` until then)."""
@@ -391,23 +398,24 @@ class CommandServer(Endpoint):
         """Send the reply a handler deferred (a map, or one already encoded); False when its
         client has gone."""
         if isinstance(result, Encoded):
-            return self._send_deferred(deferred, lambda: _encoded_reply(deferred.request_id, result))
-        return self._send_deferred(deferred, lambda: encode_frame(ok_reply(deferred.request_id, result)))
+            return self._send_deferred(deferred, lambda rid: _encoded_reply(rid, result))
+        return self._send_deferred(deferred, lambda rid: encode_frame(ok_reply(rid, result)))
 
     def fail(self, deferred: Deferred, code: str, message: str, field: str | None = None) -> bool:
         """Send the refusal of a request whose handler deferred its answer."""
-        return self._send_deferred(deferred, lambda: encode_frame(
-            error_reply(deferred.request_id, code, message, field)))
+        return self._send_deferred(deferred, lambda rid: encode_frame(
+            error_reply(rid, code, message, field)))
 
-    def _send_deferred(self, deferred: Deferred, make_frame) -> bool:
+    def _send_deferred(self, deferred: Deferred, make_frame: Callable[[int], bytes]) -> bool:
+        """Send make_frame(the request's id) to the client that deferred it."""
         if self._closed:
             raise ServerClosedError("the command server is closed")
-        client = self._clients.get(deferred.client_id)
+        client = None if deferred.client_id is None else self._clients.get(deferred.client_id)
         if client is None or client.closing or deferred.request_id is None:
             return False
         client.deferred = max(0, client.deferred - 1)
         client.last_active = time.perf_counter()
-        self._enqueue(client, make_frame(), self._carry)
+        self._enqueue(client, make_frame(deferred.request_id), self._carry)
         if client.lane:  # its one stop or estop is answered
             self._close_lane(client, self._carry)
         return not client.dead

@@ -106,10 +106,14 @@ counter in place, so either form can take over from the other.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from stewartd.control.controllers.base import Controller, boundary_layer
+
+if TYPE_CHECKING:
+    from stewartd.control.design import Design
 
 _BAR_PA = 1.0e5
 
@@ -117,6 +121,7 @@ _BAR_PA = 1.0e5
 class HydraulicAwareController(Controller):
     name = "hydraulic-aware"
     needs_design = True
+    design: Design  # needs_design: Controller refuses None
     uses_pressures = True
 
     def __init__(self, rig, design=None):
@@ -262,6 +267,7 @@ class HydraulicAwareController(Controller):
     def _bind_views(self) -> None:
         """Views of the bound buffer (made once: the loop rewrites it in place)."""
         p = self.pressures_pa
+        assert p is not None  # bound
         self._p_a, self._p_b, self._p_used = p[0:12:2], p[1:12:2], p[0:12]
 
     # -- the law ------------------------------------------------------------------------------
@@ -342,7 +348,8 @@ class HydraulicAwareController(Controller):
                 else:
                     fl[:] = 0.0
                 p = self.pressures_pa
-                ps, pt = float(p[12]), float(p[13])  # NaN where not measured
+                # NaN where not measured; p is bound (uses_pressures: before the first update)
+                ps, pt = float(p[12]), float(p[13])  # type: ignore[index]
                 if not (self.supply_measured and math.isfinite(ps)):
                     ps = self.rated_supply_pa
                 if not (self.tank_measured and math.isfinite(pt)):

@@ -8,15 +8,20 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from stewartd.control.controllers.base import Controller, boundary_layer
 
+if TYPE_CHECKING:
+    from stewartd.control.design import Design
+
 
 class RobustLyapunovController(Controller):
     name = "robust-lyapunov"
     needs_design = True
+    design: Design  # needs_design: Controller refuses None
 
     def __init__(self, rig, design=None):
         super().__init__(rig, design)
