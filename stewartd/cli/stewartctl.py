@@ -17,6 +17,7 @@ import json
 import math
 import os
 import sys
+from typing import Any
 
 from stewartd.errors import ConfigError, StewartdError
 from stewartd.files import open_regular
@@ -79,6 +80,7 @@ def _config_check(args: argparse.Namespace) -> int:
         problems = [] if getattr(args, "no_system", False) else system_problems(rig)
         link = budget_for(rig)  # the board's link at the loop rate (None: the simulated rig)
         if link is not None and not link[0].fits:
+            assert link[0].problem is not None  # a budget that does not fit says why
             problems.append((link[1], link[0].problem))
         if problems:
             raise ConfigError(str(Path(args.file)), problems)  # as load_rig names it
@@ -98,7 +100,11 @@ def _config_check(args: argparse.Namespace) -> int:
         for key_path, text in warnings:
             print(f"{args.file}: warning: {key_path}: {text}", file=sys.stderr)
     summary = rig_summary(rig)
-    budgets = [budget_for(rig, name)[0] for name in ("serial", "can")]
+    budgets = []
+    for name in ("serial", "can"):
+        budget = budget_for(rig, name)
+        assert budget is not None  # both are links
+        budgets.append(budget[0])
     summary["link_budget"] = {
         "backend": rig.board.backend,
         "links": [{"link": b.link, "rate_hz": b.rate_hz, "load": b.load, "limit": b.limit,
@@ -310,7 +316,7 @@ def _sweep(args: argparse.Namespace) -> int:
         executor.shutdown(wait=True)
         if client is not None:
             client.close()
-    out = {"stamp": runner.stamp(text, args.config, rig, scenario, controllers, args.design, axes,
+    out: dict[str, Any] = {"stamp": runner.stamp(text, args.config, rig, scenario, controllers, args.design, axes,
                                  args.seed, args.samples),
            "summary": plan.summary_by_controller(results),
            "results": plan.worst_first(results)}
@@ -747,7 +753,8 @@ def _record(args: argparse.Namespace) -> int:
         writer = StreamWriter(args.file, header)
     except (OSError, TelemetryError) as err:
         conn.close()
-        print(f"stewartctl: record: cannot write {args.file}: {err.strerror or err}", file=sys.stderr)
+        print(f"stewartctl: record: cannot write {args.file}: {getattr(err, 'strerror', None) or err}",
+              file=sys.stderr)
         return 1
     write_error = None
     with conn:
@@ -873,10 +880,10 @@ def _watch(args: argparse.Namespace) -> int:
     console = Console()
     # a terminal gets a live table (rich redraws it in place); a pipe gets plain text blocks
     tty = console.is_terminal
-    live = Live(console=console, refresh_per_second=10, auto_refresh=False) if tty else nullcontext()
+    live = Live(console=console, refresh_per_second=10, auto_refresh=False) if tty else None
     shown = 0
     try:
-        with conn, live:
+        with conn, live or nullcontext():
             while args.count is None or shown < args.count:
                 msg = conn.next_push(_push_timeout(header))
                 if "telemetry_end" in msg:
@@ -884,7 +891,7 @@ def _watch(args: argparse.Namespace) -> int:
                 if "telemetry" not in msg:
                     continue
                 row = _last_row(header, msg["telemetry"])
-                if tty:
+                if live is not None:  # a terminal (tty)
                     live.update(watch_table(header, row), refresh=True)
                 else:
                     print(format_watch(header, row) + "\n", flush=True)

@@ -16,7 +16,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import ClassVar
 
-from stewartd.interfaces.messages import Command
+from stewartd.interfaces.messages import Command, Encoded
 
 _client_ids = itertools.count(1)
 
@@ -110,7 +110,9 @@ class Deferred:
 
 
 
-Handler = Callable[[str, Command, Peer], "Mapping | Deferred | None"]
+#: the daemon's dispatch: (command, its arguments, who asks) -> the reply's map (or one
+#: already encoded), a Deferred, or None
+Handler = Callable[[str, Command, Peer], "Mapping | Encoded | Deferred | None"]
 
 
 class Endpoint(ABC):

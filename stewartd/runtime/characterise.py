@@ -21,12 +21,16 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from stewartd.errors import MissingExtra, StewartdError
 from stewartd.runtime.assembly import assemble
 from stewartd.runtime.loop import CommandRefused, State
+
+if TYPE_CHECKING:
+    from hal.sil.board import SilBoard
 from stewartd.runtime.supervisor import CommandRejected
 from stewartd.studies import characterisation as ch
 
@@ -130,7 +134,8 @@ class Bench:
         t = np.arange(n) * self.dt_s
         cmd, pose, rate = np.zeros((n, 6)), np.zeros((n, 6)), np.zeros((n, 6))
         legs, legs_cmd = np.zeros((n, 6)), np.zeros((n, 6))
-        loop, board = self.loop, self.asm.board
+        loop = self.loop
+        board = cast("SilBoard", self.asm.board)  # the bench assembles a "sil" rig
         fault = None
         k = 0
         for k in range(n):
@@ -247,7 +252,7 @@ def run(rig, controller: str | None = None, *, dofs=ch.DOFS, quick: bool = False
             # describing function, per level
             entry["describing_function"] = {}
             for level in levels:
-                rows = {"f": [], "ratio": [], "phase": [], "amplitude": []}
+                rows: dict[str, list[float]] = {"f": [], "ratio": [], "phase": [], "amplitude": []}
                 for f in freqs:
                     amp = ch.test_amplitude(lim, level, f)
                     trace, win = sine_point(bench, k, amp, f, quick)
@@ -339,11 +344,12 @@ def run(rig, controller: str | None = None, *, dofs=ch.DOFS, quick: bool = False
             ends = []
             for _ in range(2 if quick else 3):
                 fault = _move(bench, k, 0.0, target, lim)
-                trace = None if fault else bench.stream(lambda t, target=target, k=k: _at(k, target), 0.5)
-                fault = fault or trace.fault
-                if fault is None:
-                    ends.append(float(trace.pose[-1, k]))
-                    fault = _move(bench, k, target, 0.0, lim)
+                if not fault:
+                    trace = bench.stream(_held(k, target), 0.5)
+                    fault = trace.fault
+                    if fault is None:
+                        ends.append(float(trace.pose[-1, k]))
+                        fault = _move(bench, k, target, 0.0, lim)
                 if fault is not None:  # the rig is back at neutral: the next move starts there
                     report["faults"].append({"test": f"repeatability {dof}", **fault})
             tick(f"{dof} repeatability")
@@ -399,11 +405,12 @@ def _excursion(bench: Bench, k: int, lim: ch.DofLimits, quick: bool) -> dict:
     for sign in (1.0, -1.0):
         # a fault ends this part: the rig is back at neutral, not where the next move starts
         fault = _move(bench, k, 0.0, sign * target, lim)
-        trace = None if fault else bench.stream(lambda t, v=sign * target: _at(k, v), 0.5)
-        fault = fault or trace.fault
-        if fault is None:
-            reached.append(float(np.abs(trace.pose[:, k]).max()))
-            fault = _move(bench, k, sign * target, 0.0, lim)
+        if not fault:
+            trace = bench.stream(_held(k, sign * target), 0.5)
+            fault = trace.fault
+            if fault is None:
+                reached.append(float(np.abs(trace.pose[:, k]).max()))
+                fault = _move(bench, k, sign * target, 0.0, lim)
         if fault is not None:
             out["fault"] = fault
             break
@@ -428,6 +435,11 @@ def _excursion(bench: Bench, k: int, lim: ch.DofLimits, quick: bool) -> dict:
             out["acceleration_reached"] = float(np.abs(acc[win, k]).max())
         out[f"{kind}_test_hz"] = f
     return out
+
+
+def _held(k: int, value: float) -> Callable[[float], np.ndarray]:
+    """A setpoint stream (pose_at) that holds DOF ``k`` at ``value``."""
+    return lambda t: _at(k, value)
 
 
 def _at(k: int, value: float) -> np.ndarray:

@@ -40,10 +40,12 @@ import socket
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import structlog
 
+from stewartd.control.trajectory import LegTrajectory
 from stewartd.interfaces.endpoint import Deferred, Endpoint
 from stewartd.interfaces.messages import CommandRefused, Encoded
 from stewartd.interfaces.recording import FIELDS, TelemetryValueError, make_header
@@ -54,7 +56,7 @@ from stewartd.runtime import shm
 from stewartd.runtime.assembly import Assembly
 from stewartd.runtime.loop import STATE_CODES, State
 from stewartd.runtime.loop import CommandRefused as LoopRefused
-from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected, Reaction
+from stewartd.runtime.supervisor import FAULT_CODES, CommandRejected, Fault, Reaction
 from stewartd.runtime.uploads import UploadSpool
 
 log = structlog.get_logger("stewartd")
@@ -172,7 +174,7 @@ _dma_latency_fd: int | None = None
 
 
 def try_realtime(priority: int, cpu: int | None) -> dict:
-    got = {}
+    got: dict[str, str | int] = {}
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         got["sched"] = f"SCHED_FIFO {priority}"
@@ -238,7 +240,7 @@ _STREAM = frozenset(("setpoint", "setpoint_lengths", "cue"))
 class Subscription:
     decimation: int
     end_cycle: int | None  # the first cycle no longer sent (None: until the client leaves)
-    endpoint: Endpoint | None = None  # the endpoint it came through
+    endpoint: Endpoint  # the endpoint it came through
     permitted: bool = False  # its client may move the platform (the reserved slots' test)
 
 
@@ -341,7 +343,8 @@ class Daemon:
         self._seen = [0] * (max(NOTED_SIGNALS) + 1)
         self._raised_total = self._seen_total = 0
         self._ready_sent = False
-        self._run = None  # the profile being run: scenario, progress, its record in /dev/shm
+        #: the profile being run: scenario, progress, its record in /dev/shm
+        self._run: dict[str, Any] | None = None
         self.last_run: dict | None = None
         wd = os.environ.get("WATCHDOG_USEC")
         self._watchdog_every = max(1, int(int(wd) / 2e6 / self.period_s)) if wd else 0
@@ -350,7 +353,7 @@ class Daemon:
         self.subscriptions: dict[int, Subscription] = {}
         # log events: state changes, faults, a periodic summary (never one per cycle)
         self._last_state = loop.state
-        self._last_fault = None
+        self._last_fault: Fault | None = None
         self._summary_every = max(1, int(round(d.summary_interval_s / self.period_s)))
         self._waiting: dict[int, tuple] = {}  # plan ticket -> (deferred reply, command, run)
         self._last_compute_s = 0.0
@@ -388,8 +391,8 @@ class Daemon:
                        "summarising": self._run["summary"] is not None}
                       if self._run is not None else None)
         out["last_run"] = self.last_run
-        hosts = {ep.name: ep.counters.as_dict() for ep in self.endpoints
-                 if getattr(ep, "counters", None) is not None}
+        hosts = {ep.name: counters.as_dict() for ep in self.endpoints
+                 if (counters := getattr(ep, "counters", None)) is not None}
         if hosts:
             out["hosts"] = hosts  # what each host endpoint received, dropped and answered
         return out
@@ -445,8 +448,11 @@ class Daemon:
         if cmd == "reset":
             fault = loop.fault
             if loop.state is State.ESTOP or (fault is not None and fault.reaction >= Reaction.STOP):
-                what = "an emergency stop" if loop.state is State.ESTOP else (
-                    f"the fault {fault.code} (reaction {fault.reaction.name.lower()})")
+                if loop.state is State.ESTOP:
+                    what = "an emergency stop"
+                else:
+                    assert fault is not None  # not an estop: the test above took the fault
+                    what = f"the fault {fault.code} (reaction {fault.reaction.name.lower()})"
                 raise CommandRefused("not_permitted", f"a host may not clear {what}: an operator "
                                      "resets it with stewartctl reset")
         elif cmd == "engage" and not self._host_engage:
@@ -704,6 +710,7 @@ class Daemon:
         run.update(self.loop.last_plan_info or {})
         self._begin_run(run)
         traj = self.loop.trajectory
+        assert isinstance(traj, LegTrajectory)  # planned inline: the loop follows it now
         return {"state": self.loop.state.value, "samples": len(traj), "duration_s": float(traj.t_s[-1])}
 
     def _begin_run(self, run: dict) -> None:
@@ -712,6 +719,7 @@ class Daemon:
         from stewartd.runtime.planner import run_record
 
         traj = self.loop.trajectory
+        assert isinstance(traj, LegTrajectory)  # a run's plan, taken
         n = len(traj)
         path, rec = run_record(n)
         self._run = {**run, "k": 0, "n": n, "t": traj.t_s, "path": path, "rec": rec,
@@ -720,8 +728,8 @@ class Daemon:
         log.info("run_started", scenario=run["name"], duration_s=run["duration_s"],
                  design=self.loop.controller.design.summary()["region"] if self.loop.controller.design else None)
 
-    def _record_run(self) -> None:
-        r = self._run
+    def _record_run(self, r: dict[str, Any]) -> None:
+        """One cycle of the run's record (``r``: the run, ``self._run``)."""
         if r["releasing"]:  # the record is being unmapped, a piece a cycle
             return
         if r["summary"] is not None:  # finished: waiting for the planner's summary
@@ -826,7 +834,7 @@ class Daemon:
                               loop.link_error_counts):
                 self._publish()
         if self._run is not None:
-            self._record_run()
+            self._record_run(self._run)
         if loop.state is not self._last_state:
             log.info("state", state=loop.state.value, previous=self._last_state.value, t_s=round(loop.t_s, 3))
             self._last_state = loop.state

@@ -50,14 +50,27 @@ import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, cast
 
 import msgpack
 import structlog
 
 from stewartd.errors import StewartdError
-from stewartd.interfaces.endpoint import Deferred, Endpoint, Peer, PollStats, new_client_id
+from stewartd.interfaces.endpoint import (
+    Deferred,
+    Endpoint,
+    Handler,
+    Peer,
+    PollStats,
+    new_client_id,
+)
 from stewartd.interfaces.framing import _to_msgpack
 from stewartd.interfaces.messages import COMMANDS, CommandRefused, Encoded
+
+if TYPE_CHECKING:
+    from multiprocessing.process import BaseProcess
+
+    from stewartd.interfaces.unix_socket import CommandServer
 
 log = structlog.get_logger("stewartd")
 
@@ -185,12 +198,13 @@ class _Link:
                     raise EOFError("a message on the link is over its limit")
                 self._parts.append(bytes(view[1:n]))
                 continue
+            data: bytes | memoryview
             if self._parts:
                 data = b"".join(self._parts) + bytes(view[1:n])
                 self._parts.clear()
                 self._size = 0
             else:
-                data = view[1:n]
+                data = view[1:n]  # (a memoryview: unpackb takes it)
             return msgpack.unpackb(data, raw=False, strict_map_key=False)
 
     def close(self) -> None:
@@ -217,14 +231,14 @@ class FrontendLink(Endpoint):
         self._options = dict(server_options)
         self._max_upload_bytes = max_upload_bytes
         self._avoid_cpu = avoid_cpu
-        self._handler = None
+        self._handler: Handler | None = None
         self._on_internal_error = None
         self._on_disconnect = None
         self._peers: dict[int, Peer] = {}  # loop client id -> peer
         self._to_loop: dict[int, int] = {}  # front-end client id -> loop client id
         self._to_front: dict[int, int] = {}
         self._permitted: dict[int, bool] = {}
-        self._spooled: tuple[int, tuple] | None = None
+        self._spooled: tuple[int, tuple, str | None] | None = None
         self._inbox: deque = deque()  # (time received, message) waiting for room in a cycle
         self._cost: dict[str, float] = {}  # what each command cost the loop (decaying max)
         #: what the loop has run, by command (and ``want``: snapshots built)
@@ -233,7 +247,7 @@ class FrontendLink(Endpoint):
         self._closed = False
         self._next_restart = 0.0
         self.restarts = 0
-        self._proc = None
+        self._proc: BaseProcess | None = None
         self._link: _Link | None = None
         self._spawn()
         self._wait_bound(start_timeout_s)
@@ -248,6 +262,7 @@ class FrontendLink(Endpoint):
         self._proc = ctx.Process(target=frontend_main, name="stewartd-frontend", daemon=True,
                                  args=(theirs, self.path, self._options, self._max_upload_bytes,
                                        self._avoid_cpu))
+        assert self._proc is not None  # (mypy: the attribute was just set)
         self._proc.start()
         theirs.close()
         self._link = _Link(mine)
@@ -256,6 +271,7 @@ class FrontendLink(Endpoint):
             self._link.send(("ready",))
 
     def _wait_bound(self, timeout_s: float) -> None:
+        assert self._link is not None and self._proc is not None  # spawned
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()
@@ -527,11 +543,15 @@ class FrontendLink(Endpoint):
         elif kind == "want":
             name = message[1]
             if name in _READ_ONLY and self._handler is not None:
-                result = self._handler(name, _READ_ONLY_ARGS[name], None)
-                payload = result.payload if isinstance(result, Encoded) else _pack(dict(result))
+                # no peer: the daemon's dispatch takes None for these snapshots, which no client
+                # asked for (Handler's peer is a Peer for every request that has one)
+                result = self._handler(name, _READ_ONLY_ARGS[name], None)  # type: ignore[arg-type]
+                payload = (result.payload if isinstance(result, Encoded)
+                           else _pack(dict(cast(Mapping, result))))  # a read-only answer: a map
                 self._send(("snap", name, payload))
         elif kind == "bound":  # a restarted front-end has the socket
             self.serving = True
+            assert self._proc is not None  # its child sent this
             log.warning("frontend_restarted", restarts=self.restarts, pid=self._proc.pid)
         elif kind == "setup_error":
             log.error("frontend_restart_failed", error=message[2], retry_s=RESTART_EVERY_S)
@@ -548,6 +568,7 @@ class FrontendLink(Endpoint):
         model = COMMANDS[cmd]                    # the front-end answers `starting` before)
         args = model.model_construct(**args)  # validated by the front-end
         self._spooled = (peer.client_id, tuple(tuple(u) for u in uploads or ()), scenario_file)
+        assert self._handler is not None  # (see _peer above)
         try:
             result = self._handler(cmd, args, peer)
         except CommandRefused as err:
@@ -626,7 +647,7 @@ class Relay:
         from stewartd.runtime.uploads import UploadSpool
 
         self.link = link
-        self.server = None
+        self.server: CommandServer | None = None  # set once it is bound (frontend_main)
         self.spool = UploadSpool(max_upload_bytes)
         self.ready = False
         self._keys = itertools.count(1)
@@ -641,6 +662,7 @@ class Relay:
     # -- from clients (the server's handler) -----------------------------------------------------
 
     def handle(self, cmd: str, args, peer: Peer):
+        assert self.server is not None  # the server calls this
         if not self.ready:
             raise CommandRefused("starting", "stewartd is starting; try again in a moment")
         if cmd == "upload":
@@ -691,7 +713,8 @@ class Relay:
     def _withdraw_queued(self, drop) -> list[tuple[int, tuple, _Pending]]:
         """Take the queued commands ``drop(message)`` picks out of the queue (never sent: their
         spooled text goes); returns them for the caller to answer or forget."""
-        kept, taken = deque(), []
+        kept: deque[tuple[int, tuple]] = deque()
+        taken = []
         for key, message in self._queue:
             if key is not None and drop(message):
                 p = self._pending.pop(key)
@@ -736,6 +759,7 @@ class Relay:
     def on_message(self, message) -> None:
         kind = message[0]
         server = self.server
+        assert server is not None  # the loop's answers come once it is bound
         if kind in ("ok", "enc", "err", "deferred"):
             key = message[1]
             p = self._pending.get(key)
@@ -816,11 +840,12 @@ def frontend_main(sock: socket.socket, socket_path: str, options: dict, max_uplo
         return
     relay.server = server
     link.send(("bound",))
+    watched: list[_Link | CommandServer] = [link, server]
     try:
         while True:
             # (a queue waits for the loop's answers, which wake this up: no need to spin)
             busy = server.has_output or link.has_output
-            ready, _, _ = select.select([link, server], [], [], 0.001 if busy else 0.02)
+            ready, _, _ = select.select(watched, [], [], 0.001 if busy else 0.02)
             if link in ready:
                 try:
                     while (message := link.recv()) is not None:

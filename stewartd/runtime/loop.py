@@ -43,7 +43,7 @@ from stewartd.errors import StewartdError
 from stewartd.interfaces.recording import LINK_ERROR_KINDS
 from stewartd.rig.kinematics import inverse
 from stewartd.rig.workspace import pose_accepted, pose_refusal
-from stewartd.runtime.planner import InlinePlanner, PlanRefused
+from stewartd.runtime.planner import InlinePlanner, PlanRefused, ProfileRecipe
 from stewartd.runtime.supervisor import (
     FAULT_CODES,
     CommandRejected,
@@ -262,7 +262,7 @@ class ControlLoop:
         self._active = controller
         self.planner = planner or InlinePlanner(rig)
         #: the plan being waited for: (ticket, after, profile, design_for)
-        self._pending: tuple | None = None
+        self._pending: tuple[int, State, Profile | ProfileRecipe, str | None] | None = None
         self._pending_cycles = 0
         self._plan_timeout_cycles = int(PLAN_TIMEOUT_S * rig.loop.rate_hz)
         #: answers to plans (ticket, ok, message, samples, duration_s), for the daemon's replies
@@ -280,7 +280,7 @@ class ControlLoop:
         self.neutral = np.zeros(6)
         self._good_needed = good_cycles_to_standby
         self._good = 0
-        self._traj: LegTrajectory | None = None
+        self._traj: LegTrajectory | LiveMove | None = None
         self._k = 0
         self._after: State | None = None  # state to enter when the segment ends
         self._hold_y: np.ndarray | None = None
@@ -358,7 +358,7 @@ class ControlLoop:
         self._cancel("replaced by a new motion")
         self._traj, self._k, self._after = move, 0, after
 
-    def _segment(self, profile: Profile, after: State, redesign: bool = False) -> int | None:
+    def _segment(self, profile: Profile | ProfileRecipe, after: State, redesign: bool = False) -> int | None:
         """Follow an operator's motion, checked in full by
         :func:`stewartd.runtime.planner.plan_segment`. With the inline
         planner it is planned now (a refusal raises) and followed from the next cycle, and None
@@ -377,6 +377,7 @@ class ControlLoop:
         self._traj = None
         if self.planner.inline:
             result = self.planner.poll()
+            assert result is not None  # the inline planner has answered the submit
             if result.error is not None:
                 self._pending = None
                 raise PlanRefused(result.error)
@@ -746,7 +747,7 @@ class ControlLoop:
         np.multiply(self._dpose, frac, out=self.pose_cmd)
         self.pose_cmd += self._pose_from
 
-    def run(self, profile: Profile, redesign: bool = False) -> int | None:
+    def run(self, profile: Profile | ProfileRecipe, redesign: bool = False) -> int | None:
         """Follow a whole profile (it must start where the platform is commanded: neutral).
         ``redesign``: a robust law gets its bounds for this profile before it starts (what
         ``stewartctl sim`` does), else it keeps its design."""
@@ -785,7 +786,7 @@ class ControlLoop:
                               or (self.state is State.FAULT and self._after is State.STANDBY))
 
     @property
-    def trajectory(self) -> LegTrajectory | None:
+    def trajectory(self) -> LegTrajectory | LiveMove | None:
         """The segment being followed (None when holding or while planning)."""
         return self._traj
 
@@ -839,14 +840,17 @@ class ControlLoop:
         try:
             result = self.planner.poll()
         except ValueError as err:  # the planning process died: plan the request here
+            assert self._pending is not None  # cycle() polls only while a plan is pending
             ticket, after, profile, design_for = self._pending
             self._planner_lost(str(err))
             self.planner.submit(profile, design_for)
             r = self.planner.poll()
+            assert r is not None  # now the inline planner: it has answered the submit
             result = type(r)(ticket, r.traj, r.design, r.error, r.info)
         if result is not None:
             self._take_plan(result)
         elif self._pending_cycles > self._plan_timeout_cycles:
+            assert self._pending is not None  # cycle() polls only while a plan is pending
             ticket = self._pending[0]
             self._pending = None
             self._refused(ticket, f"planning took longer than {PLAN_TIMEOUT_S:g} s")
@@ -898,12 +902,13 @@ class ControlLoop:
                 if traj.__class__ is LiveMove:
                     y_d, yd_d, ydd_d, pose_k = traj.at(k)
                     self.pose_cmd[:] = pose_k
-                else:
-                    y_d, yd_d, ydd_d = traj.y_d[k], traj.yd_d[k], traj.ydd_d[k]
-                    self.pose_cmd[:] = traj.pose[k]
+                else:  # a LegTrajectory (mypy does not narrow on __class__ is)
+                    y_d, yd_d, ydd_d = traj.y_d[k], traj.yd_d[k], traj.ydd_d[k]  # type: ignore[union-attr]
+                    self.pose_cmd[:] = traj.pose[k]  # type: ignore[union-attr]
                 self._k += 1
                 if self._k >= n:
-                    self._hold_y = (traj.y_end if traj.__class__ is LiveMove else traj.y_d[-1]).copy()
+                    # (as above: the test picks the type, mypy does not see it)
+                    self._hold_y = (traj.y_end if traj.__class__ is LiveMove else traj.y_d[-1]).copy()  # type: ignore[union-attr]
                     after = self._after
                     self._traj = None
                     self._end_segment()  # a run's own design ends with the run
@@ -980,7 +985,8 @@ class ControlLoop:
         """The missed streak less what a reset's wait for the board left behind (the first
         checked cycle after the reset takes it): later missed cycles count on from there, and
         once a cycle is on time again nothing is excused any more."""
-        excused = self._streak_excused
+        # the caller (cycle) calls this only when _streak_excused is not None
+        excused: int = self._streak_excused  # type: ignore[assignment]
         if excused < 0:
             excused = self._streak_excused = missed_streak
         if excused == 0 or missed_streak < excused:

@@ -46,6 +46,7 @@ from stewartd.runtime import shm
 if TYPE_CHECKING:
     from stewartd.control.design import Design
     from stewartd.rig.config import RigConfig
+    from stewartd.studies.scenario import Scenario
 
 _FIELDS = ("t_s", "pose", "pose_rate", "pose_accel", "y_d", "yd_d", "ydd_d")
 _WIDTH = 1 + 6 * 6
@@ -95,8 +96,9 @@ class ProfileRecipe:
     a scenario written for another rig is refused (``scenario.check_rig``). The spool files are removed once
     read (here, off the loop: a file of megabytes takes a while to free)."""
 
-    scenario: object  # str (a run request), SpooledText (one the front-end spooled), or a
-    #                   parsed Scenario (stewartctl sim, tests)
+    #: a run request's text, one the front-end spooled, or a parsed Scenario (stewartctl sim,
+    #: tests)
+    scenario: str | SpooledText | Scenario
     ramp_s: float
     duration_s: float | None
     start_pose: tuple
@@ -220,7 +222,7 @@ def design_segment(rig: RigConfig, traj: LegTrajectory, controller_name: str) ->
 
 
 def _plan(rig, profile, controller_name
-          ) -> tuple[LegTrajectory | None, object, str | None, dict | None]:
+          ) -> tuple[LegTrajectory | None, Design | None, str | None, dict | None]:
     """Plan a request; every failure is an answer (traj None, error): the words of a refusal,
     or for anything unexpected its type only (the details are not for the client)."""
     try:
@@ -256,7 +258,7 @@ class InlinePlanner:
     def poll_summary(self) -> tuple[int, dict] | None:
         return self._summaries.pop(0) if self._summaries else None
 
-    def submit(self, profile: Profile, design_for: str | None = None) -> int:
+    def submit(self, profile: Profile | ProfileRecipe, design_for: str | None = None) -> int:
         ticket = self._next
         self._next += 1
         traj, design, error, info = _plan(self.rig, profile, design_for)
@@ -265,11 +267,7 @@ class InlinePlanner:
 
     def discard(self, paths) -> None:
         """Remove files the loop no longer needs (uploads nobody ran)."""
-        for path in paths:
-            try:
-                os.unlink(path)
-            except OSError:
-                pass
+        _unlink_all(paths)
 
     def poll(self) -> PlanResult | None:
         return self._done.pop(0) if self._done else None
@@ -312,7 +310,7 @@ def _worker(conn, config_text: str, source: str) -> None:  # pragma: no cover (r
     try:
         _serve(conn, rig, made)
     finally:  # the daemon's exit (or death): every plan file of ours goes, mapped or not
-        InlinePlanner.discard(None, made)
+        _unlink_all(made)
 
 
 def _serve(conn, rig, made: set[str]) -> None:  # pragma: no cover (runs in the child)
@@ -331,7 +329,7 @@ def _serve(conn, rig, made: set[str]) -> None:  # pragma: no cover (runs in the 
                 conn.send(("summary", ticket, {"note": f"no summary: {type(err).__name__}: {err}"}))
             continue
         if request[0] == "discard":
-            InlinePlanner.discard(None, request[1])
+            _unlink_all(request[1])
             made.difference_update(request[1])
             continue
         _, ticket, profile, controller_name = request
@@ -359,12 +357,22 @@ def _serve(conn, rig, made: set[str]) -> None:  # pragma: no cover (runs in the 
         conn.send(("plan", ticket, path, design, error, info))
 
 
+def _unlink_all(paths) -> None:
+    """Remove these files; one already gone (or not removable) is passed over."""
+    for path in paths:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+
 def _mapped_trajectory(path: str, releaser: shm.Releaser, on_closed) -> LegTrajectory:
     """The plan, mapped (no copy). When the loop drops it, its mapping is released a piece a
     cycle (:class:`stewartd.runtime.shm.Releaser`: unmapping 178 MB of locked pages at once, and
     freeing them, cost 40-65 ms in one cycle), then ``on_closed`` hands the file back."""
     m = shm.MappedArray(path)
     t = m.array
+    assert t is not None  # mapped just now (None once closed)
     traj = LegTrajectory(t[:, 0], *(t[:, 1 + 6 * j:7 + 6 * j] for j in range(6)))
     del t
     releaser.release_when_dropped(traj, m, on_closed=on_closed)
@@ -414,7 +422,7 @@ class ProcessPlanner:
             raise PlanRefused(f"the planning process is not available ({err})") from None
         return ticket
 
-    def submit(self, profile: Profile, design_for: str | None = None) -> int:
+    def submit(self, profile: Profile | ProfileRecipe, design_for: str | None = None) -> int:
         return self._send(lambda t: ("plan", t, profile, design_for))
 
     def _hand_back(self, mapped) -> None:
@@ -435,7 +443,7 @@ class ProcessPlanner:
         try:
             self._conn.send(("discard", tuple(paths)))
         except (OSError, ValueError):
-            InlinePlanner.discard(None, paths)
+            _unlink_all(paths)
 
     def summarise(self, path: str, k: int, name: str, excited_axes: dict, end_s: float,
                   completed: bool) -> int:

@@ -22,11 +22,15 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from stewartd.errors import StewartdError
 from stewartd.files import open_regular
+
+if TYPE_CHECKING:
+    from hal.sil.board import SilBoard
 
 MODES: dict[str, tuple[str, ...]] = {
     "pose": ("surge_m", "sway_m", "heave_m", "roll_deg", "pitch_deg", "yaw_deg"),
@@ -68,7 +72,8 @@ def read_log(path: str | Path) -> HostLog:
             expected = "; ".join(f"{m}: time_s," + ",".join(c) for m, c in MODES.items())
             raise ReplayError(f"{path}: line 1: header {','.join(header)[:120]!r} names no mode "
                               f"(expected one of {expected})")
-        t, vals = [], []
+        t: list[float] = []
+        vals: list[list[float]] = []
         try:
             for line, row in enumerate(rows, start=2):
                 if not row or all(not c.strip() for c in row):
@@ -140,6 +145,7 @@ def replay(rig, log: HostLog, controller: str | None = None, seed: int = 0,
 
     asm = assemble(rig, "sil", controller=controller, seed=seed, initial_pose=np.zeros(6),
                    lockstep=True)  # hovering at neutral: the engage is a settle
+    board = cast("SilBoard", asm.board)  # assemble(rig, "sil", ...) built it
     report = ReplayReport(log.source, log.mode, len(log.t_s))
     try:
         daemon = Daemon(asm, [], clock="lockstep")
@@ -158,13 +164,14 @@ def replay(rig, log: HostLog, controller: str | None = None, seed: int = 0,
             raise ReplayError(f"the simulated rig did not engage ({loop.state.value})")
         t0 = loop.t_s
         lo, hi = rig.legs.min_length_m, rig.legs.max_length_m
-        prev = asm.board.truth.leg_lengths_m.copy()
+        prev = board.truth.leg_lengths_m.copy()
         k, n = 0, len(log.t_s)
         end_s = float(log.t_s[-1]) + settle_s
         while loop.t_s - t0 <= end_s:
             t = loop.t_s - t0
             while k < n and log.t_s[k] <= t:
                 v = log.values[k]
+                cmd: messages.Command
                 if log.mode == "pose":
                     name, cmd = "setpoint", messages.Setpoint(pose=tuple(v), interpolate=True)
                 elif log.mode == "length":
@@ -182,7 +189,7 @@ def replay(rig, log: HostLog, controller: str | None = None, seed: int = 0,
                         report.refusals.append({"time_s": float(log.t_s[k]), "reason": err.message})
                 k += 1
             asm.step()
-            y = asm.board.truth.leg_lengths_m
+            y = board.truth.leg_lengths_m
             report.min_cushion_margin_m = min(report.min_cushion_margin_m,
                                               float(min((y - lo).min(), (hi - y).min())))
             report.peak_leg_speed_m_s = max(report.peak_leg_speed_m_s,

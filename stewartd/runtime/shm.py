@@ -219,6 +219,7 @@ def remove_stale(directory: str | None = None, now: float | None = None) -> list
                 old.append((entry.name, entry.path))
                 old_stat[entry.name] = st
             continue
+        assert m is not None  # not of the old naming: of the new
         pid = int(m.group(1))
         if pid == os.getpid() or _pid_running(pid):
             continue

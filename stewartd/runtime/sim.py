@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from stewartd.studies import metrics
 from stewartd.studies.scenario import Scenario, check_rig
 
 if TYPE_CHECKING:
+    from hal.sil.board import SilBoard
     from stewartd.rig.config import RigConfig
 
 ANGULAR = {"roll", "pitch", "yaw"}
@@ -79,7 +80,8 @@ def run_scenario(rig: RigConfig, scenario: Scenario, controller: str | None = No
     assembly = assemble(rig, "sil", controller=name, design=design, seed=seed,
                         overrides=scenario.plant_overrides(), faults=scenario.plant_faults(),
                         initial_pose=np.zeros(6), supervised=supervised, lockstep=True)
-    loop, board, step = assembly.loop, assembly.board, assembly.step
+    loop, step = assembly.loop, assembly.step
+    board = cast("SilBoard", assembly.board)  # assemble(rig, "sil", ...) built it
     ctl = loop.controller
 
     while loop.state is State.OFF:

@@ -22,9 +22,13 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from stewartd.errors import MissingExtra
 from stewartd.studies import sweep as plan
+
+if TYPE_CHECKING:
+    from stewartd.studies.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -36,7 +40,7 @@ class Job:
     rig_text: str
     rig_source: str
     rig_overrides: tuple[str, ...]
-    scenario: object  # stewartd.studies.scenario.Scenario
+    scenario: Scenario
     seed: int
     duration_s: float | None
 
@@ -65,7 +69,7 @@ def jobs_for(rig_text: str, rig_source: str, rig_overrides: list[str], rig, scen
              controllers: list[str], cases: list[dict], seed: int = 0,
              duration_s: float | None = None) -> list[Job]:
     """Every controller on every case (controller-major: a partial sweep has whole cases)."""
-    out = []
+    out: list[Job] = []
     for c in controllers:
         for case in cases:
             out.append(Job(len(out), c, case, plan.plant_section(rig, case), rig_text, rig_source,

@@ -206,13 +206,14 @@ def hysteresis(command: np.ndarray, response: np.ndarray, max_shift: int = 0) ->
     tracking delay is taken out first (``delay_samples`` up to ``max_shift``): a lag alone
     opens a gap of 4 delay / period on a triangle, which is not hysteresis."""
     if max_shift:
-        d = delay_samples(command, response, max_shift)
-        if d:
-            command, response = command[:len(command) - d], response[d:]
+        shift = delay_samples(command, response, max_shift)
+        if shift:
+            command, response = command[:len(command) - shift], response[shift:]
     centre = 0.5 * (command.max() + command.min())
     span = command.max() - command.min()
     d = np.diff(command)
-    ups, downs = [], []
+    ups: list[float] = []
+    downs: list[float] = []
     for k in range(1, len(command)):
         if (command[k - 1] - centre) * (command[k] - centre) <= 0 and command[k] != command[k - 1]:
             frac = (centre - command[k - 1]) / (command[k] - command[k - 1])

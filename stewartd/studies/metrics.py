@@ -29,10 +29,14 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from stewartd.errors import require_matplotlib
+
+#: frequencies in Hz: a sequence or a 1-D array
+Frequencies = Sequence[float] | np.ndarray
 
 __all__ = [
     "SineFit",
@@ -66,7 +70,7 @@ def _frequencies(frequencies_hz) -> np.ndarray:
     return f
 
 
-def common_period_s(frequencies_hz: Sequence[float]) -> float:
+def common_period_s(frequencies_hz: Frequencies) -> float:
     r"""The shortest time that is a whole number of periods of every frequency.
 
     Each frequency is taken as the rational :math:`f_k = p_k / q_k` given by
@@ -106,7 +110,7 @@ def _times(t_s) -> tuple[np.ndarray, float]:
     return t, float(np.median(d))
 
 
-def analysis_window(t_s, frequencies_hz: Sequence[float], settle_s: float = 5.0,
+def analysis_window(t_s, frequencies_hz: Frequencies, settle_s: float = 5.0,
                     start_s: float = 0.0, end_s: float | None = None) -> tuple[int, int]:
     """Index range ``t_s[i0:i1]`` over which tracking is measured.
 
@@ -176,7 +180,7 @@ class SineFit:
     residual_rms: float
 
 
-def fit_sines(t_s, x, frequencies_hz: Sequence[float]) -> SineFit:
+def fit_sines(t_s, x, frequencies_hz: Frequencies) -> SineFit:
     r"""Fit all the frequencies and a constant offset together by linear least squares.
 
     .. math:: x(t) \approx c + \sum_{k=1}^{F} a_k \sin(2\pi f_k t) + b_k \cos(2\pi f_k t)
@@ -220,7 +224,7 @@ def wrap_deg(angle_deg):
     return 180.0 - np.mod(180.0 - np.asarray(angle_deg, dtype=float), 360.0)
 
 
-def axis_tracking(t_s, command, response, frequencies_hz: Sequence[float], settle_s: float = 5.0,
+def axis_tracking(t_s, command, response, frequencies_hz: Frequencies, settle_s: float = 5.0,
                   start_s: float = 0.0, end_s: float | None = None, scale: float = 1.0) -> dict:
     r"""Tracking of one axis over the analysis window (:func:`analysis_window`).
 
@@ -277,7 +281,7 @@ def axis_tracking(t_s, command, response, frequencies_hz: Sequence[float], settl
     }
 
 
-def leg_tracking(t_s, y_d, y_m, frequencies_hz: Sequence[float] = (), settle_s: float = 5.0,
+def leg_tracking(t_s, y_d, y_m, frequencies_hz: Frequencies = (), settle_s: float = 5.0,
                  start_s: float = 0.0, end_s: float | None = None) -> dict:
     r"""Leg-space tracking error :math:`y_m - y_d` (measured less desired leg length, m).
 
@@ -456,7 +460,7 @@ def run_tracking_summary(name: str, excited_axes: dict, t_s, pose_cmd, pose_meas
     pose (FK of the legs) against the command, in m or deg."""
     from stewartd.rig.workspace import AXES
 
-    out = {"scenario": name, "completed": bool(completed), "axes": {}}
+    out: dict[str, Any] = {"scenario": name, "completed": bool(completed), "axes": {}}
     for axis, freqs in excited_axes.items():
         a = AXES.index(axis)
         scale = 57.29577951308232 if a >= 3 else 1.0

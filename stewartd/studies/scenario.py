@@ -88,7 +88,7 @@ class AxisSines(_Model):
                 problems.append("amplitudes_m: give exactly one of amplitudes_m and amplitudes_deg")
             elif self.frequencies_hz is None:
                 problems.append("frequencies_hz: missing key")
-            elif len(amps) != len(self.frequencies_hz):
+            elif amps is not None and len(amps) != len(self.frequencies_hz):
                 problems.append(f"frequencies_hz: {len(self.frequencies_hz)} frequencies for "
                                 f"{len(amps)} amplitudes")
             if (self.phases_deg is not None and self.frequencies_hz is not None

@@ -33,10 +33,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from itertools import product
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from stewartd.errors import StewartdError
+
+if TYPE_CHECKING:
+    from stewartd.rig.config import RigConfig
 
 DESIGNS = ("oat", "lhs", "corners")
 
@@ -63,7 +67,7 @@ class Axis:
         return float(round(v)) if self.integer else float(v)
 
 
-def uncertainty_axes(rig) -> list[Axis]:
+def uncertainty_axes(rig: RigConfig) -> list[Axis]:
     """The uncertainty set of ``rig``: its ``[uncertainty]`` box for the payload and the dead
     volume, the sweep's own ranges for the rest (module docstring)."""
     u, h, pay = rig.uncertainty, rig.hydraulics, rig.payload
