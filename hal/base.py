@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from typing import TYPE_CHECKING, ClassVar
@@ -236,7 +237,7 @@ class Board(ABC):
     def __enter__(self) -> Board:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     # -- I/O -------------------------------------------------------------------------------
@@ -253,7 +254,7 @@ class Board(ABC):
                                f"non-finite values; {self.channels} finite volts expected")
         return ADSample(float(time_s), volts)
 
-    def write(self, valve_v, dump_open: bool = False) -> np.ndarray:
+    def write(self, valve_v: object, dump_open: bool = False) -> np.ndarray:
         """Write six valve voltages (clipped to the DA range) and the dump valve. Returns the
         volts written. A malformed command nulls the valves, then raises BoardValueError."""
         if self.state is not _ACTIVE:
@@ -279,7 +280,7 @@ class Board(ABC):
         raise BoardStateError(f"{self.name}: {op}() needs {needs}, board is {self.state.name}")
 
     @staticmethod
-    def _as_volts(valve_v) -> np.ndarray | None:
+    def _as_volts(valve_v: object) -> np.ndarray | None:
         """Six finite float volts, or None for anything else (strings, ragged or complex input,
         objects, NaN, infinity, the wrong shape)."""
         if isinstance(valve_v, np.ndarray) and valve_v.dtype == np.float64:
@@ -321,8 +322,9 @@ def _all_finite(a: np.ndarray) -> bool:
     return bool(np.isfinite(a).all())
 
 
-_maximum = np.maximum
-_minimum = np.minimum
+# (typed: numpy's ufuncs return Any)
+_maximum: Callable[..., np.ndarray] = np.maximum
+_minimum: Callable[..., np.ndarray] = np.minimum
 # the I/O paths test the state by identity against these (an Enum attribute lookup is slower)
 _ACTIVE = BoardState.ACTIVE
 _INACTIVE = BoardState.INACTIVE

@@ -39,10 +39,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 from hal.can import protocol as can_protocol
 from hal.serial import protocol as serial_protocol
 from hal.serial.protocol import codes_bytes
+
+if TYPE_CHECKING:
+    from stewartd.rig.config import RigConfig
 
 #: serial protocol version 1 (hal.serial.protocol): fixed bytes of a frame around its codes
 SERIAL_SAMPLE_HEADER_BYTES = serial_protocol.SAMPLE_HEAD.size  # type, sequence, flags, time_us
@@ -104,7 +108,7 @@ class LinkBudget:
     #: how old the sample the controller uses is (cycles): 1 for a pipelined exchange whose
     #: sample arrives within the period, more where frame time and adapter latency exceed it
     sample_delay_cycles: int
-    detail: dict
+    detail: dict[str, Any]
 
     @property
     def fits(self) -> bool:
@@ -162,7 +166,7 @@ def can_budget(channels: int, bitrate: int, rate_hz: float, limit: float = CAN_L
                        "bits_per_cycle": sum(bits), "bus_time_s": cycle})
 
 
-def budget_for(rig, backend: str | None = None) -> tuple[LinkBudget, str] | None:
+def budget_for(rig: RigConfig, backend: str | None = None) -> tuple[LinkBudget, str] | None:
     """The link budget of the rig's board (``board.backend``, or ``backend``) at the loop rate,
     with the config key a refusal names; None for a board without a link (sil)."""
     name = backend or rig.board.backend

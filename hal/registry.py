@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import importlib
 from importlib.metadata import entry_points
+from typing import TYPE_CHECKING, Any
 
 from hal.base import Board, HALError
+
+if TYPE_CHECKING:
+    from stewartd.rig.config import RigConfig
 
 BACKENDS: dict[str, tuple[str, str]] = {
     "sil": ("hal.sil.board", "SilBoard"),
@@ -51,16 +55,18 @@ def board_class(name: str) -> type[Board]:
                     f"pip install 'stewartd[{extra[0]}]'") from err
             raise BackendUnavailable(f"HAL backend {name!r} cannot load: {err}") from err
         try:
-            return getattr(module, class_name)
+            cls: type[Board] = getattr(module, class_name)
+            return cls
         except AttributeError:
             raise BackendUnavailable(f"HAL backend {name!r}: {module_name} has no {class_name}") from None
     for ep in entry_points(group="stewartd.hal"):
         if ep.name == name:
-            return ep.load()
+            loaded: type[Board] = ep.load()
+            return loaded
     raise BackendNotFound(f"unknown HAL backend {name!r}; known: {', '.join(known_backends())}")
 
 
-def open_board(name: str, rig, **options) -> Board:
+def open_board(name: str, rig: RigConfig, **options: Any) -> Board:
     """Build, configure and return the board ``name`` for ``rig`` (INACTIVE: ready to read)."""
     board = board_class(name)(rig, **options)
     board.configure()

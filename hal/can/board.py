@@ -32,7 +32,7 @@ time is the host's clock when its trigger went out (protocol 1 carries no board 
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -52,7 +52,7 @@ class CanBoard(Board):
     name = "can"
 
     def __init__(self, rig, device: str | None = None, interface: str | None = None,
-                 bitrate: int | None = None, bus_options: dict | None = None):
+                 bitrate: int | None = None, bus_options: dict[str, Any] | None = None):
         super().__init__(rig)
         c = rig.board.can
         self.interface = interface or c.interface

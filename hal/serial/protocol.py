@@ -22,7 +22,12 @@ from __future__ import annotations
 
 import binascii
 import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 PROTOCOL_VERSION = 1
 HELLO_REQUEST, HELLO, SAMPLE, COMMAND = b"?", b"H", b"S", b"C"
@@ -92,7 +97,7 @@ def frame(body: bytes) -> bytes:
     return cobs_encode(body + crc16(body).to_bytes(CRC_BYTES, "big")) + b"\x00"
 
 
-def pack_codes(codes) -> bytes:
+def pack_codes(codes: Sequence[int] | np.ndarray) -> bytes:
     """12-bit codes, two in three bytes (the first code in the high bits); an odd count ends
     in two bytes."""
     out = bytearray()
@@ -149,19 +154,21 @@ def encode_hello(identity: str, channels: int, version: int = PROTOCOL_VERSION) 
     return frame(HELLO + bytes((version, channels)) + ident)
 
 
-def encode_sample(sequence: int, flags: int, board_time_us: int, codes) -> bytes:
+def encode_sample(sequence: int, flags: int, board_time_us: int,
+                  codes: Sequence[int] | np.ndarray) -> bytes:
     return frame(SAMPLE_HEAD.pack(SAMPLE, sequence & 0xFFFF, flags, board_time_us & 0xFFFFFFFF)
                  + pack_codes(codes))
 
 
-def encode_command(sequence: int, flags: int, codes) -> bytes:
+def encode_command(sequence: int, flags: int, codes: Sequence[int] | np.ndarray) -> bytes:
     if len(codes) != 6:
         raise ValueError(f"a command carries six valve codes, not {len(codes)}")
     return frame(COMMAND_HEAD.pack(COMMAND, sequence & 0xFFFF, flags) + pack_codes(codes))
 
 
-def decode_body(body: bytes, channels: int | None = None):
-    """A checked body (CRC removed) as :class:`Hello`, :class:`Sample` or :class:`Command`."""
+def decode_body(body: bytes, channels: int | None = None) -> Hello | Sample | Command | bytes:
+    """A checked body (CRC removed) as :class:`Hello`, :class:`Sample` or :class:`Command`
+    (or :data:`HELLO_REQUEST` itself)."""
     kind = body[:1]
     if kind == SAMPLE:
         if channels is None or len(body) != SAMPLE_HEAD.size + codes_bytes(channels):

@@ -60,7 +60,7 @@ class SilBoard(Board):
         return self.plant.truth
 
     @property
-    def active_faults(self) -> list:
+    def active_faults(self) -> list[Fault]:
         """The plant faults that have started so far."""
         assert self.plant is not None  # opened
         return list(self.plant.active_faults)

@@ -30,7 +30,7 @@ import reprlib
 import tomllib
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
@@ -47,6 +47,9 @@ from stewartd.errors import ConfigError
 from stewartd.rig.layout import PRESSURES as PRESSURE_NAMES
 from stewartd.rig.layout import STANDARD as STANDARD_CHANNELS
 from stewartd.rig.layout import layout_problems
+
+if TYPE_CHECKING:
+    from stewartd.rig.kinematics import KinematicsSolver
 
 # ---------------------------------------------------------------------------------------------
 # Shared field types: strict numbers (TOML integers are accepted where a float is expected,
@@ -925,7 +928,7 @@ class RigConfig(_Section):
         return ChannelLayout(self.io.ad_channels)
 
     @cached_property
-    def solver(self):
+    def solver(self) -> KinematicsSolver:
         """The rig's :class:`stewartd.rig.kinematics.KinematicsSolver` (preallocated, reused)."""
         from stewartd.rig.kinematics import KinematicsSolver
 
@@ -966,7 +969,7 @@ _shown.maxlevel, _shown.maxstring, _shown.maxother = 4, 60, 60
 _shown.maxlist = _shown.maxtuple = 8
 
 
-def _key_path(loc: tuple) -> str:
+def _key_path(loc: tuple[Any, ...]) -> str:
     parts: list[str] = []
     for i, part in enumerate(loc):
         # Discriminated unions add the tag to the location (geometry.parametric.x): drop it.
@@ -1060,7 +1063,7 @@ def validate_rig(rig: RigConfig) -> list[tuple[str, str]]:
     return problems
 
 
-def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
+def parse_rig(data: dict[str, Any], source: str = "<config>") -> RigConfig:
     """Validate a parsed TOML document. Raises :class:`ConfigError` naming ``source``."""
     try:
         rig = RigConfig.model_validate(data)
@@ -1074,7 +1077,7 @@ def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
     return rig
 
 
-def apply_overrides(data: dict, overrides: list[str], source: str) -> dict:
+def apply_overrides(data: dict[str, Any], overrides: list[str], source: str) -> dict[str, Any]:
     """Apply ``key.path=VALUE`` overrides (VALUE in TOML syntax: ``2e4``, ``"pd"``, ``[1, 2]``)
     to a parsed rig document. An override of a key that does not exist is refused, like an
     unknown key in the file."""

@@ -14,10 +14,12 @@ Derivatives: ``dR/dalpha = S(ex) R``, ``dR/dbeta = Rx S(ey) Ry Rz``, ``dR/dgamma
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 
-def rotation_entries(ca, sa, cb, sb, cg, sg) -> list:
+def rotation_entries(ca, sa, cb, sb, cg, sg) -> list[Any]:
     """The 9 entries of R, row-major."""
     return [
         cb * cg, -cb * sg, sb,
@@ -26,7 +28,7 @@ def rotation_entries(ca, sa, cb, sb, cg, sg) -> list:
     ]
 
 
-def rotation_derivative_entries(ca, sa, cb, sb, cg, sg) -> list:
+def rotation_derivative_entries(ca, sa, cb, sb, cg, sg) -> list[Any]:
     """The 27 entries of dR/dalpha, dR/dbeta, dR/dgamma (three 3x3 matrices, row-major)."""
     z = 0.0 * ca
     return [
@@ -45,7 +47,7 @@ def rotation_derivative_entries(ca, sa, cb, sb, cg, sg) -> list:
     ]
 
 
-def rotation_hessian_entries(ca, sa, cb, sb, cg, sg) -> list:
+def rotation_hessian_entries(ca, sa, cb, sb, cg, sg) -> list[Any]:
     """The 54 entries of the six distinct second derivatives of R, in the order
     (aa, ab, ag, bb, bg, gg), each 3x3 row-major.
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.linalg.lapack import dgesv as _dgesv
@@ -100,7 +100,7 @@ class KinematicsSolver:
         self._fk_outer = np.ascontiguousarray(
             (self._fk_points[:, None, :] * self.platform_m[None, :, :]).reshape(7, 18))  # Qc
         # the last solve's final iterate (a list) and its evaluation (see _fk_legs)
-        self._memo: tuple[list, tuple] | None = None
+        self._memo: tuple[list[float], tuple[Any, ...]] | None = None
         # the chord's inverse Jacobian (from the last Newton step) and the Newton right-hand
         # side [r | I]
         self._chord: np.ndarray | None = None
@@ -227,7 +227,7 @@ class KinematicsSolver:
         JdT[3:] = (W1 * n_dot + dW1 * n).sum(axis=1)
         return y, self._jacobian_from(n, W), JdT.T
 
-    def _fk_legs(self, q: list) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray]:
+    def _fk_legs(self, q: list[float]) -> tuple[tuple[Any, ...], np.ndarray, np.ndarray, np.ndarray]:
         """At pose ``q`` (a list): the trig of the angles, M = [R | D | I] (3, 7), a (6, 6)
         buffer whose rows 0-2 hold the leg vectors l = M @ Pbig (rows 3-5 are for
         :meth:`_fk_jacobian_t`), and the leg lengths y (6,)."""
@@ -241,7 +241,7 @@ class KinematicsSolver:
         l = _dot(M, self._fk_points, out=buf[:3])
         return trig, M, buf, np.sqrt(_dot(_ONES3, l * l))
 
-    def _fk_jacobian_t(self, trig: tuple, M: np.ndarray, buf: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def _fk_jacobian_t(self, trig: tuple[Any, ...], M: np.ndarray, buf: np.ndarray, y: np.ndarray) -> np.ndarray:
         """J^T (6, 6) at the pose of :meth:`_fk_legs`. Row k of the rotational part is
         ``n_i . (dR_k P_i) = (1 / y_i) sum_jm dR_k[j, m] l_ji P_mi``: the (3, 9) derivative
         entries times the outer products X = M @ Qc (rows 3 j + m); then every row is divided

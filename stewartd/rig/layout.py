@@ -15,6 +15,7 @@ does not measure is NaN, and the checks that need it are skipped, said so at sta
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +28,7 @@ _AUX = re.compile(r"^aux_[a-z0-9_]{1,32}$")
 MAX_CHANNELS = 64
 
 
-def layout_problems(names) -> list[str]:
+def layout_problems(names: Sequence[object]) -> list[str]:
     """What is wrong with a list of AD channel names (empty: nothing)."""
     problems = []
     if not 6 <= len(names) <= MAX_CHANNELS:

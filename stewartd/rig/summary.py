@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -15,7 +16,7 @@ if TYPE_CHECKING:
     from stewartd.rig.config import RigConfig
 
 
-def rig_summary(rig: RigConfig) -> dict:
+def rig_summary(rig: RigConfig) -> dict[str, Any]:
     """Plain data (JSON-ready, SI units) describing a validated rig."""
     neutral = np.zeros(6)
     lengths = inverse(rig, neutral)
@@ -50,13 +51,13 @@ def rig_summary(rig: RigConfig) -> dict:
     }
 
 
-def _pose_text(pose) -> str:
+def _pose_text(pose: Sequence[float]) -> str:
     t = [f"{v * 1e3:+.0f}" for v in pose[:3]]
     a = [f"{math.degrees(v):+.1f}" for v in pose[3:]]
     return f"[{', '.join(t)}] mm [{', '.join(a)}] deg"
 
 
-def format_summary(s: dict, source: str = "") -> str:
+def format_summary(s: dict[str, Any], source: str = "") -> str:
     pl = s["pose_limits"]
     p = s["payload"]
     b = s["m1_bounds"]

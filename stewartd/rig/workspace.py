@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from stewartd.rig.kinematics import _as_pose, _as_poses
 
@@ -124,7 +125,7 @@ def _leg_limits(rig: RigConfig, margin_m: float | None) -> tuple[float, float]:
     return rig.legs.min_length_m + margin, rig.legs.max_length_m - margin
 
 
-def check_poses(rig: RigConfig, poses, margin_m: float | None = None) -> WorkspaceReport:
+def check_poses(rig: RigConfig, poses: npt.ArrayLike, margin_m: float | None = None) -> WorkspaceReport:
     """Check N poses (N, 6) at once. ``margin_m`` defaults to ``workspace.leg_margin_m``;
     pass 0 for the bare stroke."""
     poses = _as_poses(poses)
@@ -209,7 +210,7 @@ def pose_refusal(rig: RigConfig, pose: np.ndarray) -> str:
     return "; ".join(v.describe() for v in found)
 
 
-def check_pose(rig: RigConfig, pose, margin_m: float | None = None) -> PoseCheck:
+def check_pose(rig: RigConfig, pose: npt.ArrayLike, margin_m: float | None = None) -> PoseCheck:
     """Check one pose: which limits it breaks (legs with margin, axes, singularity) and by how
     much. A non-finite pose is refused outright."""
     pose = _as_pose(pose)
