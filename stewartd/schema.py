@@ -34,13 +34,6 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class _Section(BaseModel):
-    """Base of every config section: unknown keys are errors, sections are immutable (numbers are
-    strict through their field types)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
 # ---------------------------------------------------------------------------------------------
 # The Moog mode's envelope: [host.moog] (stewartd.interfaces.moog)
 

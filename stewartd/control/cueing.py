@@ -92,8 +92,6 @@ from stewartd.rig.config import (  # noqa: F401
     CueingConfig,
     Flag,
     Knee,
-    NonNegative,
-    Positive,
     RotationalChannel,
     StrictModel,
     TiltChannel,

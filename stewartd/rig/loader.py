@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -80,7 +81,7 @@ def validate_rig(rig: RigConfig) -> list[tuple[str, str]]:
 
 
 
-def parse_rig(data: dict, source: str = "<config>") -> RigConfig:
+def parse_rig(data: dict[str, Any], source: str = "<config>") -> RigConfig:
     """Validate a parsed TOML document. Raises :class:`ConfigError` naming ``source``."""
     try:
         rig = RigConfig.model_validate(data)

@@ -41,8 +41,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from stewartd.errors import StewartdError
 from stewartd.files import open_regular
-from stewartd.rig.config import NonNegative, Positive, Real, validation_problems
+from stewartd.rig.config import validation_problems
 from stewartd.rig.workspace import AXES
+from stewartd.schema import NonNegative, Positive, Real
 
 BUILT_IN = ("paper-angular", "paper-translational", "paper-angular-heavy", "prototype-angular")
 _TRANSLATION = ("surge", "sway", "heave")
@@ -88,7 +89,7 @@ class AxisSines(_Model):
                 problems.append("amplitudes_m: give exactly one of amplitudes_m and amplitudes_deg")
             elif self.frequencies_hz is None:
                 problems.append("frequencies_hz: missing key")
-            elif len(amps) != len(self.frequencies_hz):
+            elif amps is not None and len(amps) != len(self.frequencies_hz):
                 problems.append(f"frequencies_hz: {len(self.frequencies_hz)} frequencies for "
                                 f"{len(amps)} amplitudes")
             if (self.phases_deg is not None and self.frequencies_hz is not None
