@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import heapq
 import os
+import time
 import tty
 from dataclasses import dataclass
 from typing import Any
@@ -145,6 +146,23 @@ class EmulatedBoard:
 
     def _unplugged_for_good(self, t: float) -> bool:
         return any(f.kind == "unplug" and f.duration_s <= 0 and f.active(t) for f in self.faults)
+
+    def _link_step(self, now: float, t0: float, disconnect) -> bool | None:
+        """The unplug fault's part of a transport's serving loop at board time ``now``: None
+        when the link is up (a device that was unplugged is put back first: ``_replugged``);
+        True when it is unplugged (``disconnect`` called once, the plant stepped, the next step
+        waited for: the loop goes round again); False when the unplug is for good (the
+        emulator ends)."""
+        if not self._fault("unplug", now):
+            if self.unplugged:
+                self._replugged()
+            return None
+        if not self.unplugged:
+            disconnect()
+        if not self._while_unplugged(now):
+            return False
+        time.sleep(max(0.0, self._next_due() - (time.monotonic() - t0)))
+        return True
 
     def _while_unplugged(self, now: float) -> bool:
         """One step of an unplug at board time ``now``: the device goes (the first step), the

@@ -221,15 +221,11 @@ class CanBoardEmulator(EmulatedBoard):
             now = time.monotonic() - t0
             if duration_s is not None and now >= duration_s:
                 break
-            if self._fault("unplug", now):
-                if not self.unplugged:
-                    self._disconnect()
-                if not self._while_unplugged(now):
-                    break
-                time.sleep(max(0.0, self._next_due() - (time.monotonic() - t0)))
+            link = self._link_step(now, t0, self._disconnect)
+            if link is False:
+                break
+            if link:
                 continue
-            if self.unplugged:
-                self._replugged()
             self._step_plant(now)
             for kind, data in self._due(now):
                 if kind == "deliver":

@@ -103,16 +103,12 @@ class BoardEmulator(EmulatedBoard):
             now = time.monotonic() - t0
             if duration_s is not None and now >= duration_s:
                 break
-            if self._fault("unplug", now):
-                if not self.unplugged:
-                    self._close_pty()
-                if not self._while_unplugged(now):
-                    break
-                time.sleep(max(0.0, self._next_due() - (time.monotonic() - t0)))
+            link = self._link_step(now, t0, self._close_pty)
+            if link is False:
+                break
+            if link:
                 continue
-            if self.unplugged:
-                self._replugged()
-                fd = self.master
+            fd = self.master  # (a new pty after a replug)
             self._step_plant(now)  # the plant on the board's clock, the last command's valves
             for kind, data in self._due(now):
                 if kind == "deliver":

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import errno
 import math
-import os
 import socket
 import time
 from collections import OrderedDict
@@ -55,7 +54,15 @@ from dataclasses import dataclass
 
 from stewartd.interfaces import host_protocol as hp
 from stewartd.interfaces import udp_guard
-from stewartd.interfaces.endpoint import Deferred, Endpoint, Handler, Peer, PollStats, new_client_id
+from stewartd.interfaces.endpoint import (
+    Deferred,
+    Endpoint,
+    Handler,
+    Peer,
+    PollStats,
+    new_client_id,
+    uid_permission,
+)
 from stewartd.interfaces.messages import CommandRefused
 
 #: the receive buffer: a second of a 500 Hz host's datagrams, so a stalled cycle loses none
@@ -111,11 +118,6 @@ class _Host:
     verified_ns: int = 0  #: when its socket's owner was last checked (loopback, no key)
 
 
-def default_uid_rule(uid: int) -> bool:
-    """Root and the daemon's own user: the Unix socket's rule without a configured list."""
-    return uid == 0 or uid == os.geteuid()
-
-
 class UdpHostEndpoint(Endpoint):
     """stewartd's UDP host protocol on ``(bind_address, port)``.
 
@@ -155,7 +157,7 @@ class UdpHostEndpoint(Endpoint):
         self.key = key
         #: who may send, without a key: the owner of the sending socket, on loopback
         self.check_owner = key is None and is_loopback(self.address[0])
-        self.permits_uid = permits_uid or default_uid_rule
+        self.permits_uid = permits_uid or uid_permission()  # root and the daemon's own user
         self.max_hosts = max_hosts
         self.forget_after_ns = int(forget_after_s * 1e9)
         self.counters = hp.HostCounters()

@@ -468,10 +468,7 @@ class Daemon:
         owner = self._owner
         now = time.monotonic()
         if owner is None or not self.loop.streaming or owner.client_id == peer.client_id:
-            if owner is not None and owner.client_id == peer.client_id:
-                self._owner_seen_s = now
-            else:
-                self._owner, self._owner_seen_s = peer, now
+            self._owner_seen_s = now  # (the owner is set by dispatch once it is accepted)
             return
         ep = self._endpoints.get(owner.endpoint)
         gone = ep is not None and not ep.is_connected(owner.client_id)
